@@ -15,11 +15,13 @@ static const char usage[] =
     "\n"
     "codec: frames per second to decode and to encode a 2-body, 67-marker FRAME_OF_DATA,\n"
     "       and TRC and C3D read speed in MB/s on the largest shared takes\n"
-    "       (DIR/btkdata/SprintMotion.trc, DIR/ezc3d/Vicon.c3d). DIR defaults to\n"
+    "       (DIR/btkdata/SprintMotion.trc, DIR/ezc3d/Vicon.c3d, and the largest file of\n"
+    "       marker data only, DIR/kineticstoolkit/kinematics_basket_sprint.c3d). DIR defaults to\n"
     "       $TF_SHARED_DATA, else ../shared/data; the file figures are skipped when absent.\n"
     "       Each figure is the median of N runs (default 7) of about 0.2 s each.\n"
     "\n"
-    "  --json    one line: {\"decode_fps\", \"encode_fps\", \"trc_mb_s\", \"c3d_mb_s\", ...}\n"
+    "  --json    one line: {\"decode_fps\", \"encode_fps\", \"trc_mb_s\", \"c3d_mb_s\",\n"
+    "            \"c3d_points_mb_s\", \"frame_bytes\", \"runs\"}\n"
     "  -h, --help\n";
 
 static double now_s(void) {
@@ -172,18 +174,21 @@ static int bench_codec(int json, const char *dir, int runs) {
         tf_cli_error("bench", "codec: %s", tf_strerror(r));
         return TF_EXIT_FAIL;
     }
-    char trc[4096], c3d[4096];
+    char trc[4096], c3d[4096], pts[4096];
     snprintf(trc, sizeof(trc), "%s/btkdata/SprintMotion.trc", dir);
     snprintf(c3d, sizeof(c3d), "%s/ezc3d/Vicon.c3d", dir);
-    double trc_size = 0, c3d_size = 0;
+    snprintf(pts, sizeof(pts), "%s/kineticstoolkit/kinematics_basket_sprint.c3d", dir);
+    double trc_size = 0, c3d_size = 0, pts_size = 0;
     double trc_mb = bench_read(trc, runs, &trc_size);
     double c3d_mb = bench_read(c3d, runs, &c3d_size);
+    double pts_mb = bench_read(pts, runs, &pts_size);
     if (json) {
         printf("{");
         json_number("decode_fps", cf.decode_fps, 0);
         json_number("encode_fps", cf.encode_fps, 0);
         json_number("trc_mb_s", trc_mb, 0);
         json_number("c3d_mb_s", c3d_mb, 0);
+        json_number("c3d_points_mb_s", pts_mb, 0);
         json_number("frame_bytes", (double)cf.payload, 0);
         json_number("runs", runs, 1);
         printf("}\n");
@@ -200,7 +205,12 @@ static int bench_codec(int json, const char *dir, int runs) {
     if (isnan(c3d_mb))
         printf("  C3D read: skipped (%s not readable)\n", c3d);
     else
-        printf("  C3D read %8.1f MB/s  %s (%.2f MB; target >= 300)\n", c3d_mb, c3d, c3d_size);
+        printf("  C3D read %8.1f MB/s  %s (%.2f MB, mostly analog samples the reader\n"
+               "                       skips; target >= 300)\n",
+               c3d_mb, c3d, c3d_size);
+    if (!isnan(pts_mb))
+        printf("  C3D read %8.1f MB/s  %s (%.2f MB, all marker data)\n", pts_mb, pts,
+               pts_size);
     return TF_EXIT_OK;
 }
 
