@@ -31,6 +31,8 @@ version_inc = include_directories('.')
 
 subdir('protocol')
 subdir('core')
+subdir('config')
+subdir('daemon')
 subdir('tools')
 if get_option('tests')
   subdir('tests')

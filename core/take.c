@@ -165,6 +165,14 @@ int tf_take_copy(tf_take *dst, const tf_take *src) {
     return 0;
 }
 
+double tf_units_to_mm(const char *units) {
+    if (strcmp(units, "m") == 0)
+        return 1000.0;
+    if (strcmp(units, "cm") == 0)
+        return 10.0;
+    return 1.0;
+}
+
 long tf_take_find(const tf_take *t, const char *name) {
     const char *colon = strchr(name, ':');
     for (uint32_t b = 0; b < t->n_bodies; b++) {

@@ -52,6 +52,9 @@ static inline float *tf_take_at(const tf_take *t, uint32_t frame, uint32_t marke
 static inline bool tf_take_missing(const tf_take *t, uint32_t frame, uint32_t marker) {
     return tf_take_at(t, frame, marker)[0] != tf_take_at(t, frame, marker)[0];
 }
+/* Millimetres per unit of a take ("m" 1000, "cm" 10, anything else 1: mm). */
+double tf_units_to_mm(const char *units);
+
 /* Marker index by name, either "Marker" or "Body:Marker"; -1 when absent. */
 long tf_take_find(const tf_take *t, const char *name);
 /* The body a marker belongs to. */

@@ -16,7 +16,12 @@ typedef struct tf_cmd {
     const char *usage;                 /* the whole help text for `takefill help NAME` */
 } tf_cmd;
 
-extern const tf_cmd tf_cmd_info, tf_cmd_convert, tf_cmd_replay, tf_cmd_record, tf_cmd_bench;
+extern const tf_cmd tf_cmd_info, tf_cmd_convert, tf_cmd_replay, tf_cmd_record, tf_cmd_bench,
+    tf_cmd_fill, tf_cmd_eval, tf_cmd_status;
+
+/* `takefill bench match` (tools/bench_match.c): argv[0] is "match". */
+int tf_bench_match(int argc, char **argv);
+extern const char tf_bench_match_usage[];
 
 /* Exit codes: 0 success, 1 failure at run time, 2 bad usage. */
 enum { TF_EXIT_OK = 0, TF_EXIT_FAIL = 1, TF_EXIT_USAGE = 2 };

@@ -12,6 +12,7 @@
 
 static const char usage[] =
     "usage: takefill bench codec [--json] [--data DIR] [--runs N]\n"
+    "       takefill bench match [--json] [--runs N] [--source FILE]\n"
     "\n"
     "codec: frames per second to decode and to encode a 2-body, 67-marker FRAME_OF_DATA,\n"
     "       and TRC and C3D read speed in MB/s on the largest shared takes\n"
@@ -22,6 +23,18 @@ static const char usage[] =
     "\n"
     "  --json    one line: {\"decode_fps\", \"encode_fps\", \"trc_mb_s\", \"c3d_mb_s\",\n"
     "            \"c3d_points_mb_s\", \"frame_bytes\", \"runs\"}\n"
+    "\n"
+    "match: milliseconds per fill for paper, solo and auto, and for paper's naive form\n"
+    "       (direct convolution at every sigma step, full DTW each time) in the same run, on\n"
+    "       two 60 s takes at 120 Hz with 67 markers built from a real take (default\n"
+    "       Sample_Jump2.c3d from $TF_TESTDATA, $TF_SHARED_DATA/c3dorg, ../shared/data/c3dorg\n"
+    "       or tests/data) looped forwards and backwards; the solo take is time-warped\n"
+    "       (tempo 0.69..1.31) and moved. One marker (Nurse:LSHO) hidden over 0.5, 1, 2, 4\n"
+    "       and 16.6 s; same_result checks that naive and fast paper fills agree. Each\n"
+    "       figure is the median of N runs (default 3).\n"
+    "  --json    {\"gaps\":[{\"gap_s\", \"frames\", \"paper_ms\", \"solo_ms\", \"auto_ms\",\n"
+    "            \"naive_paper_ms\", \"speedup\", \"max_diff\", \"same_result\"}, ...], ...}\n"
+    "  --source FILE  the real take to build from (any rate, >= 35 fully visible markers)\n"
     "  -h, --help\n";
 
 static double now_s(void) {
@@ -224,6 +237,8 @@ static int run(int argc, char **argv) {
     const char *dir = getenv("TF_SHARED_DATA");
     if (!dir || !*dir)
         dir = "../shared/data";
+    if (argc >= 2 && strcmp(argv[1], "match") == 0)
+        return tf_bench_match(argc - 1, argv + 1);
     optind = 1;
     while ((c = getopt_long(argc, argv, "", opts, NULL)) != -1) {
         if (c == 'j')
@@ -243,7 +258,7 @@ static int run(int argc, char **argv) {
     }
     if (strcmp(argv[optind], "codec") == 0)
         return bench_codec(json, dir, (int)runs);
-    tf_cli_error("bench", "no benchmark '%s' (codec)", argv[optind]);
+    tf_cli_error("bench", "no benchmark '%s' (codec, match)", argv[optind]);
     return TF_EXIT_USAGE;
 }
 

@@ -76,6 +76,7 @@ struct replay {
     uv_timer_t tick;
     uv_signal_t sigint, sigterm;
     bool have_udp, ending;
+    uint64_t drain_start_ns; /* finish(): when the UDP drain began */
     struct sockaddr_storage tcp_bound, udp_bound, group;
 
     tf_take take;
@@ -816,6 +817,18 @@ static void close_handle(uv_handle_t *h) {
         uv_close(h, NULL);
 }
 
+/* Closing a UDP handle cancels the datagrams still queued in libuv, which would lose the
+ * take's last frames: the tick timer waits (at most LINGER_MS) for the queue to drain. */
+static void drain_udp(uv_timer_t *t) {
+    replay *rp = t->data;
+    if (uv_udp_get_send_queue_count(&rp->udp) > 0 &&
+        uv_hrtime() - rp->drain_start_ns < (uint64_t)LINGER_MS * 1000000u)
+        return;
+    uv_timer_stop(&rp->tick);
+    close_handle((uv_handle_t *)&rp->tick);
+    close_handle((uv_handle_t *)&rp->udp);
+}
+
 /* Ends the replay: every client is shut down cleanly (its queued frames still go out),
  * every handle closes, and uv_run returns once they are gone. */
 static void finish(replay *rp) {
@@ -824,12 +837,15 @@ static void finish(replay *rp) {
     rp->ending = true;
     rp->playing = false;
     uv_timer_stop(&rp->tick);
-    close_handle((uv_handle_t *)&rp->tick);
     close_handle((uv_handle_t *)&rp->server);
     close_handle((uv_handle_t *)&rp->sigint);
     close_handle((uv_handle_t *)&rp->sigterm);
-    if (rp->have_udp)
-        close_handle((uv_handle_t *)&rp->udp);
+    if (rp->have_udp) {
+        rp->drain_start_ns = uv_hrtime();
+        uv_timer_start(&rp->tick, drain_udp, 0, 1);
+    } else {
+        close_handle((uv_handle_t *)&rp->tick);
+    }
     for (client *c = rp->clients; c; c = c->next)
         tf_conn_shutdown(&c->conn, LINGER_MS);
 }

@@ -6,6 +6,8 @@ fuzz_targets = {
   'dgram' : protocol_dep,
   'trc' : core_dep,
   'c3d' : core_dep,
+  'spans' : core_dep,
+  'config' : config_dep,
 }
 foreach name, dep : fuzz_targets
   src = 'fuzz_' + name + '.c'

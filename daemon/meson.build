@@ -1,0 +1,12 @@
+# daemon/: libuv code. tf_net (TKFL connections, refcounted buffers, SDK2 datagrams,
+# addresses) is shared by takefilld and the takefill command's replay and record.
+net_lib = static_library('tf_net', 'net.c', dependencies : [protocol_dep, uv_dep])
+net_dep = declare_dependency(link_with : net_lib, include_directories : include_directories('.'),
+  dependencies : [protocol_dep, uv_dep])
+
+takefilld_exe = executable('takefilld',
+  'main.c', 'daemon.c', 'upstream.c', 'downstream.c', 'relay.c', 'control.c', 'notify.c',
+  'dlog.c',
+  include_directories : version_inc,
+  dependencies : [core_dep, net_dep, config_dep, cjson_dep, m_dep],
+  install : true, install_dir : get_option('sbindir'))
