@@ -199,6 +199,15 @@ class Daemon:
     def alive(self) -> bool:
         return self.proc.poll() is None
 
+    def stop(self) -> None:
+        """SIGTERM: an orderly stop, exit 0, and nothing from the sanitizers."""
+        self.proc.send_signal(signal.SIGTERM)
+        rc = wait_exit(self.proc, 10, "takefilld after SIGTERM")
+        err = stderr_of(self.proc)
+        assert rc == 0, f"takefilld exit {rc}: {err[-2000:]}"
+        for bad in ("runtime error", "AddressSanitizer", "LeakSanitizer"):
+            assert bad not in err, f"takefilld: {bad}: {err[-3000:]}"
+
 
 def record(port: int, out: str, name: str, extra=()) -> subprocess.Popen:
     return spawn(TAKEFILL, ["record", "--connect", f"127.0.0.1:{port}", "--out", out, *extra],
@@ -335,6 +344,7 @@ def case_three_recorders():
         f"span history {hist}"
     assert st["upstream"]["frames"] == n and st["upstream"]["iframe_gaps"] == 0, st["upstream"]
     assert wait_exit(rp, 10, "replay") == 0, stderr_of(rp)
+    d.stop()
 
 
 def case_reconnect():
@@ -380,7 +390,7 @@ def case_reconnect():
         assert recorded_count(r) == first + n, stderr_of(r)
         got = read_trc(outs[i])
         same_rows(got["rows"], src["rows"][:first] + src["rows"], outs[i])
-    assert d.alive()
+    d.stop()
 
 
 def _fake_upstream(plan: list[str], port_box: list, log: list, go: threading.Event,
@@ -502,6 +512,7 @@ def case_bad_upstream():
         assert all(row[1] is None and row[0][0] == i + 1 for i, row in enumerate(got["rows"]))
         err = stderr_of(d.proc)
         assert "bad TKFL stream" in err and "inside a message" in err, err[-1500:]
+        d.stop()
     finally:
         stop.set()
         th.join(5)
@@ -549,7 +560,7 @@ def case_sdk2():
     assert wait_exit(rp, 10, "replay") == 0, stderr_of(rp)
     # The host is gone: a stall is a state, not an exit.
     wait_until(lambda: d.status()["upstream"]["state"] == "stalled", 5, "the stall")
-    assert d.alive()
+    d.stop()
 
 
 def case_config_errors():
@@ -637,9 +648,7 @@ def case_reload():
         "max_clients"] == 64
     assert st["counters"]["reloads"]["value"] == 2
     assert st["counters"]["reload_failures"]["value"] == 2
-    assert d.alive()
-    d.proc.send_signal(signal.SIGTERM)
-    assert wait_exit(d.proc, 10, "takefilld") == 0, stderr_of(d.proc)
+    d.stop()
     assert not os.path.exists(d.sock_path), "the control socket was left behind"
 
 
