@@ -28,7 +28,7 @@
     X(drop_shape, "frames dropped: bodies or marker counts differ from BODYDEFS")         \
     X(drop_limits, "frames dropped: more bodies or markers than limits.*")                \
     X(drop_encode, "frames dropped: could not be encoded for downstream")                 \
-    X(upstream_decode_errors, "upstream packets that failed to decode (connection closed)") \
+    X(upstream_decode_errors, "upstream packets that failed to decode (TCP: closed and reconnected; SDK2: dropped)") \
     X(upstream_reconnects, "upstream reconnections")                                      \
     X(upstream_foreign, "SDK2 datagrams ignored: not from the upstream host")             \
     X(defs_changes, "BODYDEFS changes seen")                                              \

@@ -36,7 +36,7 @@ typedef struct ds_batch {
 } ds_batch;
 
 typedef struct ds_client {
-    tf_conn conn;          /* first: the close callback gets &conn */
+    tf_conn conn;          /* conn.data points back here */
     ds_batch *batch;       /* messages not yet handed to libuv, in order */
     tf_downstream *s;
     struct ds_client *prev, *next;
@@ -172,7 +172,29 @@ static void client_flush(ds_client *c) {
         if (b->payload[i] && b->payload[i]->len)
             bufs[nb++] = uv_buf_init((char *)b->payload[i]->data, (unsigned)b->payload[i]->len);
     }
-    int r = uv_write(&b->req, (uv_stream_t *)&c->conn.tcp, bufs, nb, batch_written);
+    /* Most batches fit the socket buffer: written at once, they need no request, no
+     * callback and no change of the poll set. libuv refuses the try while older writes
+     * wait in its queue, so the order holds. */
+    int r = uv_try_write((uv_stream_t *)&c->conn.tcp, bufs, nb);
+    if (r == UV_EAGAIN || r == UV_ENOSYS)
+        r = 0;
+    if (r < 0) {
+        batch_free(b);
+        tf_conn_close(&c->conn);
+        return;
+    }
+    size_t done = (size_t)r;
+    unsigned first = 0;
+    while (first < nb && done >= bufs[first].len)
+        done -= bufs[first++].len;
+    if (first == nb) {
+        batch_free(b);
+        return;
+    }
+    bufs[first].base += done;
+    bufs[first].len -= done;
+    r = uv_write(&b->req, (uv_stream_t *)&c->conn.tcp, bufs + first, nb - first,
+                 batch_written);
     if (r < 0) {
         batch_free(b);
         tf_conn_close(&c->conn);
@@ -224,10 +246,10 @@ static int client_send(ds_client *c, uint16_t type, tf_msgbuf *payload, uint64_t
     b->bytes += TF_TKFL_HDR + n;
     c->conn.msgs_out++;
     c->last_tx_ns = now;
-    if (b->n == DS_BATCH_MAX) {
+    tf_downstream *s = c->s;
+    if (b->n == DS_BATCH_MAX || s->closing) {
         client_flush(c);
     } else {
-        tf_downstream *s = c->s;
         if (!s->flush_armed) {
             uv_prepare_start(&s->flush_prepare, on_flush_prepare);
             uv_check_start(&s->flush_check, on_flush_check);
@@ -254,9 +276,14 @@ static void client_cut(ds_client *c, int code, const char *text) {
     if (!tf_conn_usable(&c->conn))
         return;
     c->dropped = true;
-    /* What was gathered for it is dropped with it; the ERROR goes straight to libuv. */
-    batch_free(c->batch);
-    c->batch = NULL;
+    /* What was gathered for it is dropped with it, and so are the sequence numbers it
+     * took, so that the ERROR follows the last message sent without a gap. */
+    if (c->batch) {
+        c->conn.tx_seq -= c->batch->n;
+        c->conn.msgs_out -= c->batch->n;
+        batch_free(c->batch);
+        c->batch = NULL;
+    }
     tf_conn_send_error(&c->conn, code, "%s", text);
     tf_conn_shutdown(&c->conn, DS_LINGER_MS);
 }
@@ -321,6 +348,21 @@ static void client_sync_defs(ds_client *c, uint64_t now) {
 
 /* ---- requests ---- */
 
+/* GetContextFrameRate: the rate the upstream host reports (upstream.c asks it and shows it
+ * in its status as "host_rate_hz"), else the configured ring.rate_hz. Not a measured rate:
+ * recorders write the answer into take files, and jitter must not change it. */
+static float context_rate(tf_daemon *d) {
+    double hz = 0;
+    if (d->up) {
+        cJSON *u = tf_upstream_status(d->up, uv_hrtime());
+        const cJSON *h = cJSON_GetObjectItemCaseSensitive(u, "host_rate_hz");
+        if (cJSON_IsNumber(h) && h->valuedouble > 0 && h->valuedouble < 1e6)
+            hz = h->valuedouble;
+        cJSON_Delete(u);
+    }
+    return (float)(hz > 0 ? hz : d->cfg.ring.rate_hz);
+}
+
 /* The answer to one GENERAL_REQUEST, as tools/cmd_replay.c gives it: a type and either 4
  * bytes in out (*ret_n) or, for GetFrameOfData, the newest frame in *ret_buf (borrowed). */
 static uint16_t general_reply(tf_downstream *s, uint32_t channel, const uint8_t *p, size_t n,
@@ -337,9 +379,7 @@ static uint16_t general_reply(tf_downstream *s, uint32_t channel, const uint8_t 
     cmd[len] = '\0';
     *ret_n = 4;
     if (strcmp(cmd, "GetContextFrameRate") == 0) {
-        /* The configured rate, not a measured one: it is what the ring is sized for and it
-         * does not wobble with network jitter (recorders write it into take files). */
-        put_f32(out, (float)s->d->cfg.ring.rate_hz);
+        put_f32(out, context_rate(s->d));
     } else if (strcmp(cmd, "GetContextAnalogSampleRate") == 0) {
         put_f32(out, 0.0f);
     } else if (strcmp(cmd, "GetContextAnalogBitDepth") == 0) {
@@ -429,12 +469,15 @@ static void client_msg(tf_conn *conn, const tf_tkfl_msg *m) {
                        "(corrected)", at);
             return;
         }
+        /* Logged when it changes only: a client may repeat SUBSCRIBE as often as it likes. */
+        if (!c->subscribed || c->channel != ch || c->flags != fl)
+            tf_log(&d->log, TF_LOG_INFO, TF_LG_FANOUT,
+                   "client %s subscribed to the %s channel%s", c->addr,
+                   ch == 0 ? "live" : "corrected",
+                   (fl & DS_FLAG_LATEST_ONLY) ? " (latest only)" : "");
         c->channel = ch;
         c->flags = fl;
         c->subscribed = true;
-        tf_log(&d->log, TF_LOG_INFO, TF_LG_FANOUT, "client %s subscribed to the %s channel%s",
-               c->addr, ch == 0 ? "live" : "corrected",
-               (fl & DS_FLAG_LATEST_ONLY) ? " (latest only)" : "");
         break;
     }
     case TF_PKT_HEARTBEAT:

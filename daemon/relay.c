@@ -50,7 +50,7 @@ struct tf_relay {
     tf_msgbuf *empty_frame, *empty_defs;
     tf_frame *trim;         /* scratch for a frame that has to lose parts to fit */
     uint8_t me[TF_ME_SIZE];
-    tf_ratelimit rl_send, rl_size;
+    tf_ratelimit rl_send, rl_size, rl_peer;
     void (*done)(tf_daemon *d);
     uint8_t rbuf[65536];
 };
@@ -126,6 +126,21 @@ static relay_peer *peer_find(tf_relay *r, const struct sockaddr *addr) {
     return p;
 }
 
+/* GetContextFrameRate: the rate the upstream host reports (upstream.c asks it and shows it
+ * in its status as "host_rate_hz"), else the configured ring.rate_hz. Not a measured rate:
+ * recorders write the answer into take files, and jitter must not change it. */
+static float context_rate(tf_daemon *d) {
+    double hz = 0;
+    if (d->up) {
+        cJSON *u = tf_upstream_status(d->up, uv_hrtime());
+        const cJSON *h = cJSON_GetObjectItemCaseSensitive(u, "host_rate_hz");
+        if (cJSON_IsNumber(h) && h->valuedouble > 0 && h->valuedouble < 1e6)
+            hz = h->valuedouble;
+        cJSON_Delete(u);
+    }
+    return (float)(hz > 0 ? hz : d->cfg.ring.rate_hz);
+}
+
 /* The answer to one GENERAL_REQUEST (protocol.md "Requests answered"): a type and either 4
  * bytes in out (*ret_n) or, for GetFrameOfData, the newest frame in *ret_buf (borrowed). */
 static uint16_t general_reply(tf_relay *r, const uint8_t *p, size_t n, uint8_t out[4],
@@ -142,7 +157,7 @@ static uint16_t general_reply(tf_relay *r, const uint8_t *p, size_t n, uint8_t o
     cmd[len] = '\0';
     *ret_n = 4;
     if (strcmp(cmd, "GetContextFrameRate") == 0) {
-        put_f32(out, (float)r->d->cfg.ring.rate_hz);
+        put_f32(out, context_rate(r->d));
     } else if (strcmp(cmd, "GetContextAnalogSampleRate") == 0) {
         put_f32(out, 0.0f);
     } else if (strcmp(cmd, "GetContextAnalogBitDepth") == 0) {
@@ -184,8 +199,6 @@ static void reply_bytes(tf_relay *r, uv_udp_t *udp, const struct sockaddr *to, u
         tf_log_rl(&r->d->log, &r->rl_send, uv_hrtime(), TF_LOG_WARN, TF_LG_RELAY,
                   "reply %s: %s", tf_pkt_name(type), e > -1000 ? uv_strerror(e) : tf_strerror(e));
 }
-
-static void apply_config(tf_relay *r);
 
 static void udp_recv(uv_udp_t *udp, ssize_t nread, const uv_buf_t *buf,
                      const struct sockaddr *addr, unsigned flags) {
@@ -230,9 +243,11 @@ static void udp_recv(uv_udp_t *udp, ssize_t nread, const uv_buf_t *buf,
     case TF_PKT_ARE_YOU_THERE:
         reply_bytes(r, udp, addr, TF_PKT_HERE_I_AM, r->me, sizeof(r->me));
         if (!peer->greeted) {
+            /* Limited: anyone can send datagrams from as many ports as they like. */
             char text[96];
             tf_net_format(addr, text, sizeof(text));
-            tf_log(&d->log, TF_LOG_INFO, TF_LG_RELAY, "SDK2 client %s said hello", text);
+            tf_log_rl(&d->log, &r->rl_peer, r->last_rx_ns, TF_LOG_INFO, TF_LG_RELAY,
+                      "SDK2 client %s said hello", text);
         }
         peer->greeted = true;
         break;
@@ -420,6 +435,7 @@ int tf_relay_new(tf_daemon *d, tf_relay **ret) {
     }
     r->rl_send = (tf_ratelimit)TF_RATELIMIT_INIT(10000000000ull, 5);
     r->rl_size = (tf_ratelimit)TF_RATELIMIT_INIT(10000000000ull, 5);
+    r->rl_peer = (tf_ratelimit)TF_RATELIMIT_INIT(10000000000ull, 10);
     *ret = r;
     return 0;
 }
@@ -521,6 +537,10 @@ void tf_relay_broadcast(tf_relay *r, const tf_frame *f) {
     bool trimmed = false;
     int e = encode_dgram(r, f, &b, &trimmed);
     if (e < 0) {
+        /* REQUEST_FRAME must not get an older frame, perhaps of other definitions: until a
+         * frame fits again it gets an empty one. */
+        tf_msgbuf_unref(r->newest);
+        r->newest = NULL;
         d->counters.relay_dropped++;
         tf_log_rl(&d->log, &r->rl_size, now, TF_LOG_WARN, TF_LG_RELAY,
                   "frame %" PRId32 " not relayed: %s", f->iframe, tf_strerror(e));
@@ -582,6 +602,8 @@ cJSON *tf_relay_status(tf_relay *r) {
         return o;
     }
     tf_daemon *d = r->d;
+    /* A reload may have moved the relay while no frame came to apply it: status shows where
+     * it runs now, not where it ran. */
     apply_config(r);
     cJSON_AddBoolToObject(o, "enabled", d->cfg.relay.enabled);
     cJSON_AddBoolToObject(o, "running", r->sock != NULL);

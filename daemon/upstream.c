@@ -915,12 +915,12 @@ cJSON *tf_upstream_status(tf_upstream *u, uint64_t now_ns) {
         ok &= cJSON_AddBoolToObject(o, "host_known", u->have_host) != NULL;
     }
     ADD_STR("state", state_names[u->state]);
-    ADD_NUM("state_s", (double)(now_ns - u->state_ns) / 1e9);
+    ADD_NUM("state_s", round((double)(now_ns - u->state_ns) / 1e6) / 1e3);
     ADD_NUM("frames", u->frames);
     ADD_NUM("frames_connection", u->frames_conn);
     ADD_NUM("rate_hz", round(measured_rate(u, now_ns) * 100) / 100);
     if (u->last_frame_ns)
-        ADD_NUM("last_frame_age_s", (double)(now_ns - u->last_frame_ns) / 1e9);
+        ADD_NUM("last_frame_age_s", round((double)(now_ns - u->last_frame_ns) / 1e6) / 1e3);
     else
         ok &= cJSON_AddNullToObject(o, "last_frame_age_s") != NULL;
     if (u->d->upstream_rate_hz > 0)

@@ -1112,8 +1112,12 @@ static int get_tag(tf_frame *f, int32_t tag, const uint8_t *p, uint32_t n, size_
         int32_t nc = ld_i32(p), ns = ld_i32(p + 4);
         if (nc < 0 || nc > 2)
             return fail(err, TF_E_TAG, at);
-        if (ns < 0 || 8 + 8 * (uint64_t)nc * (uint64_t)ns != n)
-            return fail(err, TF_E_TAG, ns < 0 ? at + 4 : off + 4);
+        /* The encoder's bound on nSamples applies here too, so whatever decodes can be
+         * sent on (nCounters 0 with any nSamples would otherwise pass the size check). */
+        if (ns < 0 || ns > INT32_MAX / 16)
+            return fail(err, TF_E_TAG, at + 4);
+        if (8 + 8 * (uint64_t)nc * (uint64_t)ns != n)
+            return fail(err, TF_E_TAG, off + 4);
         size_t cnt = (size_t)nc * (size_t)ns;
         if (grow_doubles(&f->encoder, &f->cap_encoder, cnt) < 0)
             return fail(err, TF_E_NOMEM, at);

@@ -74,6 +74,9 @@ struct replay {
     uv_tcp_t server;
     uv_udp_t udp;
     uv_timer_t tick;
+    /* --max: pumps once per loop turn. A 0 ms timer re-armed from its own callback would
+     * run again in the same pass and starve I/O (and signals) entirely. */
+    uv_idle_t idle;
     uv_signal_t sigint, sigterm;
     bool have_udp, ending;
     uint64_t drain_start_ns; /* finish(): when the UDP drain began */
@@ -462,6 +465,7 @@ static bool backpressured(const replay *rp) {
 }
 
 static void tick(uv_timer_t *t);
+static void on_idle(uv_idle_t *h);
 
 static void pump(replay *rp) {
     if (!rp->playing || rp->ending)
@@ -470,13 +474,14 @@ static void pump(replay *rp) {
         for (int n = 0; n < MAX_MODE_BATCH && rp->playing && !rp->ending; n++) {
             if (backpressured(rp)) {
                 /* Waiting for the slowest reader: look again in a millisecond. */
+                uv_idle_stop(&rp->idle);
                 uv_timer_start(&rp->tick, tick, 1, 0);
                 return;
             }
             send_frame(rp);
         }
         if (!rp->ending)
-            uv_timer_start(&rp->tick, tick, 0, 0);
+            uv_idle_start(&rp->idle, on_idle);
         return;
     }
     /* Drift-free pacing: frame i is due at start + i * period on the monotonic clock, so
@@ -499,6 +504,8 @@ static void pump(replay *rp) {
 }
 
 static void tick(uv_timer_t *t) { pump(t->data); }
+
+static void on_idle(uv_idle_t *h) { pump(h->data); }
 
 static void maybe_start(replay *rp) {
     if (rp->playing || rp->ending || rp->hellos < (uint64_t)rp->o.wait_clients)
@@ -837,6 +844,7 @@ static void finish(replay *rp) {
     rp->ending = true;
     rp->playing = false;
     uv_timer_stop(&rp->tick);
+    close_handle((uv_handle_t *)&rp->idle);
     close_handle((uv_handle_t *)&rp->server);
     close_handle((uv_handle_t *)&rp->sigint);
     close_handle((uv_handle_t *)&rp->sigterm);
@@ -963,8 +971,10 @@ static int replay_run(int argc, char **argv) {
         goto out_take;
     uv_tcp_init(&rp->loop, &rp->server);
     uv_timer_init(&rp->loop, &rp->tick);
+    uv_idle_init(&rp->loop, &rp->idle);
     uv_signal_init(&rp->loop, &rp->sigint);
     uv_signal_init(&rp->loop, &rp->sigterm);
+    rp->idle.data = rp;
     rp->server.data = rp->tick.data = rp->sigint.data = rp->sigterm.data = rp;
     code = start_network(rp);
     if (code == TF_EXIT_OK)

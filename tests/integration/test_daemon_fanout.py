@@ -6,7 +6,7 @@ socket, and the independent wire codec sdk2wire. One line per case ("ok CASE" or
 path.
 
 One daemon serves the whole run, in two phases:
-  A. `replay Gait.trc --loop --speed 10 --wait-clients 2`: the daemon is the replay's first
+  A. `replay Gait.trc --loop --speed 20 --wait-clients 2`: the daemon is the replay's first
      client, so the replay waits (an idle upstream) until this script says HELLO_WORLD to it
      directly. Before that, 8 reading clients, a client that stops reading and a slow
      latest-only viewer connect; then an 11th client is refused (max_clients 10), a
@@ -14,7 +14,12 @@ One daemon serves the whole run, in two phases:
      replay is paused with SIGSTOP (HEARTBEATs again), then it is stopped.
   B. A second replay of another take on the same port: the daemon reconnects and the clients
      still connected get DEFS_CHANGED; the SDK2 relay is exercised with a Python SDK2 client
-     (requests, replies, multicast frames on 127.0.0.1)."""
+     (requests, replies, multicast frames on 127.0.0.1); a reload (control socket) lowers
+     max_clients and moves the relay's group while everyone stays connected.
+  C. A third take of 6 x 1000 markers: its 72 kB frames reach the TCP clients whole, while
+     the relay, which cannot fit them in a datagram, drops and counts them.
+
+Environment: TAKEFILL, TAKEFILLD (the binaries), TF_TESTDATA (tests/data). About 6 s."""
 
 from __future__ import annotations
 
@@ -168,17 +173,24 @@ def free_udp_port() -> int:
     return port
 
 
-def start_daemon(up_port: int, group_port: int):
+CONFIG = os.path.join(TMP, "takefill.json")
+
+
+def write_config(group_port: int, max_clients: int = MAX_CLIENTS) -> None:
     cfg = {
         "upstream": {"reconnect_min_ms": 20, "reconnect_max_ms": 200},
-        "downstream": {"max_clients": MAX_CLIENTS, "queue_limit": QUEUE_LIMIT,
+        "downstream": {"max_clients": max_clients, "queue_limit": QUEUE_LIMIT,
                        "heartbeat_ms": HEARTBEAT_MS},
         "relay": {"enabled": True, "interface": "127.0.0.1", "request_port": 0,
                   "group": f"{RELAY_GROUP_ADDR}:{group_port}"},
     }
-    path = os.path.join(TMP, "takefill.json")
-    with open(path, "w") as f:
+    with open(CONFIG, "w") as f:
         json.dump(cfg, f)
+
+
+def start_daemon(up_port: int, group_port: int):
+    write_config(group_port)
+    path = CONFIG
     ctl = os.path.join(TMP, "ctl.sock")
     p = spawn(TAKEFILLD, ["--config", path, "--upstream", f"tcp://127.0.0.1:{up_port}",
                           "--listen", "127.0.0.1:0", "--control", ctl], "takefilld")
@@ -192,6 +204,23 @@ def start_daemon(up_port: int, group_port: int):
     expect(r[3] == f"{RELAY_GROUP_ADDR}:{group_port}", f"relay group {r[3]}")
     host, port = r[1].rsplit(":", 1)
     return p, int(a[2].rsplit(":", 1)[1]), c[1], (host, int(port))
+
+
+def ctl_request(ctl_path: str, req: dict) -> dict:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(5)
+    try:
+        s.connect(ctl_path)
+        s.sendall(json.dumps(req).encode() + b"\n")
+        buf = b""
+        while b"\n" not in buf:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    finally:
+        s.close()
+    return json.loads(buf.split(b"\n", 1)[0])
 
 
 def status(ctl_path: str) -> dict:
@@ -213,8 +242,13 @@ def status(ctl_path: str) -> dict:
     return reply
 
 
+def flat_counters(reply: dict) -> dict:
+    """The counters section as {name: value} (each counter may be {"value", "description"})."""
+    return {k: (v["value"] if isinstance(v, dict) else v) for k, v in reply["counters"].items()}
+
+
 def counters(ctl_path: str) -> dict:
-    return status(ctl_path)["counters"]
+    return flat_counters(status(ctl_path))
 
 
 def wait_slot(ctl_path: str) -> None:
@@ -359,6 +393,22 @@ def iframe_of(payload: bytes) -> int:
     return struct.unpack_from("<i", payload)[0]
 
 
+def big_take(path: str, bodies: int, markers: int, frames: int) -> None:
+    """A TRC of bodies x markers ("B0:M0000" labels), every marker present, 60 Hz."""
+    labels = [f"B{b}:M{m:04d}" for b in range(bodies) for m in range(markers)]
+    n = len(labels)
+    with open(path, "w") as f:
+        f.write("PathFileType\t4\t(X/Y/Z)\tbig.trc\n")
+        f.write("DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\t"
+                "OrigDataStartFrame\tOrigNumFrames\n")
+        f.write(f"60.00\t60.00\t{frames}\t{n}\tmm\t60.00\t1\t{frames}\n")
+        f.write("Frame#\tTime\t" + "\t\t\t".join(labels) + "\n")
+        f.write("\t\t" + "\t".join(f"X{i}\tY{i}\tZ{i}" for i in range(1, n + 1)) + "\n\n")
+        for i in range(frames):
+            vals = "\t".join(f"{j}.5\t{i}.25\t{j % 7}.125" for j in range(n))
+            f.write(f"{i + 1}\t{i / 60:.4f}\t{vals}\n")
+
+
 # ---------------------------------------------------------------- the run
 class Run:
     pass
@@ -375,7 +425,13 @@ def run() -> None:
     def setup():
         # The daemon must hold the definitions before the clients say hello (the replay sends
         # BODYDEFS on the daemon's HELLO_WORLD).
-        wait_for(lambda: counters(R.ctl)["defs_changes"] >= 1, 10, "the first BODYDEFS")
+        def have_defs():
+            st = status(R.ctl)
+            server = st.get("server", {})
+            if "have_defs" in server:
+                return server["have_defs"] is True
+            return flat_counters(st)["defs_changes"] >= 1
+        wait_for(have_defs, 10, "the first BODYDEFS")
         R.good = []
         for i in range(N_GOOD):
             s = connect(R.dport)
@@ -469,8 +525,13 @@ def run() -> None:
         R.replay.wait(timeout=10)
         live = counters(R.ctl)["frames_live"]
         # Done when nothing more can come: every client has every frame the daemon released.
-        wait_for(lambda: all(R.drain.frames(i) >= live for i in range(N_GOOD)),
-                 10, "the last frames")
+        try:
+            wait_for(lambda: all(R.drain.frames(i) >= live for i in range(N_GOOD)), 10,
+                     "the last frames")
+        except Fail as e:
+            got = [R.drain.frames(i) for i in range(N_GOOD)]
+            raise Fail(f"{e}: the daemon released {live} frames (frames_live), the clients "
+                       f"got {got}") from None
         time.sleep(2 * HEARTBEAT_MS / 1000)
         R.frames_live = counters(R.ctl)["frames_live"]
 
@@ -510,7 +571,9 @@ def run() -> None:
         inner = [k for k in range(first, last) if t[k] == w.HEARTBEAT]
         expect(inner, "no HEARTBEAT while the upstream was paused")
         before = sum(1 for x in t[:inner[0]] if x == w.FRAME_OF_DATA)
-        expect(abs(before - R.pause_at) < 100, f"heartbeat after frame {before}, paused near "
+        # Frames already on their way when the replay stopped still arrive; only the pause
+        # leaves a gap of a heartbeat period.
+        expect(abs(before - R.pause_at) < 500, f"heartbeat after frame {before}, paused near "
                f"{R.pause_at}")
         expect(t[last + 1:] and set(t[last + 1:]) == {w.HEARTBEAT},
                f"after the stream ended: {t[last + 1:last + 5]}")
@@ -541,6 +604,9 @@ def run() -> None:
         expect(t[:2] == [w.HERE_I_AM, w.BODYDEFS], f"stalled client began with {t[:3]}")
         nf = t.count(w.FRAME_OF_DATA)
         expect(nf < R.frames_live, f"the stalled client got all {nf} frames")
+        # What reached it is a prefix of its stream, the ERROR (if it came) right after the
+        # last frame sent: no sequence number skipped.
+        expect([m[1] for m in msgs] == list(range(len(msgs))), "stalled client: seq gap")
         if w.ERROR in t:
             code, text = w.unpack_error(msgs[t.index(w.ERROR)][2])
             expect("slow" in text, f"ERROR {code} {text!r}")
@@ -559,7 +625,7 @@ def run() -> None:
         v = mine[0]
         expect(v.get("latest_only") is True or (v.get("flags", 0) & 1),
                f"viewer flags in status: {v}")
-        dropped = st["counters"]["client_frames_dropped_latest"]
+        dropped = flat_counters(st)["client_frames_dropped_latest"]
         expect(dropped > 0, "no frames dropped for the latest-only viewer")
         expect(v.get("frames_dropped") == dropped, f"per-client drops {v.get('frames_dropped')} "
                f"vs counter {dropped}")
@@ -735,6 +801,84 @@ def run() -> None:
                f"{c['frames_live']} frames released")
 
     check("relay", relay)
+
+    def join(port: int) -> socket.socket:
+        g = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        SOCKS.append(g)
+        g.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        g.bind((RELAY_GROUP_ADDR, port))
+        mreq = socket.inet_aton(RELAY_GROUP_ADDR) + socket.inet_aton("127.0.0.1")
+        g.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+        g.settimeout(5)
+        return g
+
+    def reload_live():
+        # A reload lowers max_clients below what is connected and moves the relay's group:
+        # the clients connected keep their connections, a new one is refused, and frames go
+        # to the new group.
+        before = counters(R.ctl)
+        connected = len(status_clients(status(R.ctl)))
+        port2 = free_udp_port()
+        g2 = join(port2)
+        write_config(port2, max_clients=connected)
+        rep = ctl_request(R.ctl, {"cmd": "reload"})
+        expect(rep.get("ok") is True, f"reload: {rep}")
+        s = connect(R.dport)
+        hello(s, "after reload")
+        m = w.Reader(s).read_msg()
+        expect(m is not None and m[0] == w.ERROR, "a client over the new max_clients was let in")
+        after = counters(R.ctl)
+        expect(after["clients_rejected_full"] == before["clients_rejected_full"] + 1,
+               "clients_rejected_full did not count the refusal")
+        expect(len(status_clients(status(R.ctl))) == connected, "clients lost over the reload")
+        data, src = g2.recvfrom(65536)
+        expect(src == R.relay, f"frame on the new group from {src}")
+        expect(w.unpack_dgram(data)[0] == w.FRAME_OF_DATA, "not a frame on the new group")
+        st = status(R.ctl).get("relay", {})
+        expect(st.get("group") == f"{RELAY_GROUP_ADDR}:{port2}", f"relay status group {st}")
+        expect(not any(R.drain.eof), "a client lost its connection over the reload")
+
+    check("reload_live", reload_live)
+
+    def relay_oversized():
+        # Frames of 6 bodies x 1000 markers (72 kB) cannot travel as one SDK2 datagram: the
+        # relay drops them and counts it, TCP clients still get them whole.
+        path = os.path.join(TMP, "big.trc")
+        big_take(path, bodies=6, markers=1000, frames=20)
+        before = counters(R.ctl)
+        kill(R.replay_b)
+        R.replay_c, _ = start_replay(path, R.rport, ["--loop", "--wait-clients", "1"],
+                                     "replay_c")
+        wait_for(lambda: types_of(R.drain.msgs(0)).count(w.DEFS_CHANGED) == 2, 15,
+                 "DEFS_CHANGED of the big take")
+
+        def big_frames():
+            t = R.drain.msgs(0)
+            k = len(t) - 1 - types_of(t)[::-1].index(w.DEFS_CHANGED)
+            return [m for m in t[k:] if m[0] == w.FRAME_OF_DATA]
+        fr = wait_for(lambda: len(big_frames()) >= 10 and big_frames(), 15, "big frames")
+        expect(len(fr[0][2]) > w.SDK2_MAX_PAYLOAD, f"big frame of {len(fr[0][2])} bytes")
+        f = w.unpack_frame(fr[0][2])
+        expect([len(b[1]) for b in f["bodies"]] == [1000] * 6, "big frame shape")
+        c = counters(R.ctl)
+        expect(c["relay_dropped"] - before["relay_dropped"] >= 10,
+               f"relay_dropped went from {before['relay_dropped']} to {c['relay_dropped']}")
+        expect(c["relay_trimmed"] == 0, "a frame with nothing to trim was counted as trimmed")
+        req = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        SOCKS.append(req)
+        req.bind(("127.0.0.1", 0))
+        req.settimeout(2)
+        req.sendto(w.pack_dgram(w.HELLO_WORLD, w.pack_me("big")), R.relay)
+        req.sendto(w.pack_dgram(w.REQUEST_FRAME), R.relay)
+        req.sendto(w.pack_dgram(w.REQUEST_BODYDEFS), R.relay)
+        got = [w.unpack_dgram(req.recvfrom(65536)[0]) for _ in range(3)]
+        expect([t for t, _ in got] == [w.HERE_I_AM, w.FRAME_OF_DATA, w.BODYDEFS],
+               f"replies {[w.TYPE_NAMES.get(t) for t, _ in got]}")
+        expect(w.unpack_frame(got[1][1])["bodies"] == [],
+               "REQUEST_FRAME got a frame that is not the newest (it could not be relayed)")
+        expect(len(w.unpack_bodydefs(got[2][1])) == 6, "relay BODYDEFS of the big take")
+
+    check("relay_oversized", relay_oversized)
 
     def daemon_alive():
         expect(R.daemon.poll() is None, f"takefilld exited: {stderr_of(R.daemon)}")

@@ -300,7 +300,9 @@ def case_three_recorders():
     wait_until(lambda: clients_streaming(d, 4), 10, "four subscribed clients")
     say_hello_tcp(rport)
     frames, seqs = [], [s0, s1]
+    deadline = time.monotonic() + 20  # heartbeats keep the socket busy: bound it here
     while len(frames) < n:
+        assert time.monotonic() < deadline, f"raw client: {len(frames)} of {n} frames in 20 s"
         m = rd.read_msg()
         assert m is not None, f"daemon closed the raw client after {len(frames)} frames"
         seqs.append(m[1])
@@ -652,6 +654,31 @@ def case_reload():
     assert not os.path.exists(d.sock_path), "the control socket was left behind"
 
 
+def case_reload_upstream():
+    """A reload that changes upstream.url (no --upstream flag this time) drops the old
+    target and connects to the new one at once."""
+    rp, rport = start_replay([data("Res16bits.trc"), "--speed", "10"])
+    path = tmp("reload-up.json")
+    dead = free_port()
+    with open(path, "w") as f:
+        json.dump({"upstream": {"url": f"tcp://127.0.0.1:{dead}", "reconnect_min_ms": 5000,
+                                "reconnect_max_ms": 60000}}, f)
+    d = Daemon(["--config", path])
+    wait_until(lambda: d.status()["upstream"]["attempts"] >= 1, 5, "a first attempt")
+    assert d.status()["upstream"]["state"] in ("backoff", "connecting")
+    with open(path, "w") as f:
+        json.dump({"upstream": {"url": f"tcp://127.0.0.1:{rport}", "reconnect_min_ms": 5000,
+                                "reconnect_max_ms": 60000}}, f)
+    d.proc.send_signal(signal.SIGHUP)
+    # Well inside the 5 s backoff: the reload itself made the daemon connect.
+    st = wait_until(lambda: (lambda s: s if s["counters"]["frames_live"]["value"] == 100
+                             else None)(d.status()), 3, "the take from the new upstream")
+    assert st["upstream"]["url"] == f"tcp://127.0.0.1:{rport}", st["upstream"]
+    assert "upstream.url" in stderr_of(d.proc)
+    assert wait_exit(rp, 10, "replay") == 0, stderr_of(rp)
+    d.stop()
+
+
 def _notify_case(abstract: bool):
     ns = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     SOCKS.append(ns)
@@ -721,6 +748,7 @@ CASES = [
     ("sdk2", case_sdk2),
     ("config_errors", case_config_errors),
     ("reload", case_reload),
+    ("reload_upstream", case_reload_upstream),
     ("notify", case_notify),
 ]
 
