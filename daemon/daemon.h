@@ -146,6 +146,9 @@ void tf_daemon_on_upstream_state(tf_daemon *d, const char *state, const char *de
  * either way. 0 or a negative code. */
 int tf_daemon_reload(tf_daemon *d, char *why, size_t why_cap);
 
+/* What GENERAL_REQUEST answers report for this daemon (downstream and relay). */
+tf_host_info tf_daemon_host_info(tf_daemon *d);
+
 /* ---- status (control socket) ---- */
 /* The whole status object {"v":1, "server":..., "upstream":..., ...} or one section. */
 cJSON *tf_daemon_status_json(tf_daemon *d, const char *section);

@@ -15,7 +15,6 @@
 /* Datagrams waiting in libuv past this are not multicast at all (and counted), as a lossy
  * medium would lose them: the relay never holds memory for a stalled interface. */
 #define RELAY_QUEUE_LIMIT ((size_t)1 << 20)
-#define RELAY_UP_AXIS_Z 2
 #define RELAY_TEXT 64
 
 typedef struct relay_peer {
@@ -56,19 +55,6 @@ struct tf_relay {
 };
 
 /* ---- helpers ---- */
-
-static void put_u32(uint8_t *p, uint32_t v) {
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-    p[2] = (uint8_t)(v >> 16);
-    p[3] = (uint8_t)(v >> 24);
-}
-
-static void put_f32(uint8_t *p, float f) {
-    uint32_t v;
-    memcpy(&v, &f, sizeof(v));
-    put_u32(p, v);
-}
 
 static int make_me(uint8_t out[TF_ME_SIZE]) {
     tf_me me;
@@ -126,55 +112,16 @@ static relay_peer *peer_find(tf_relay *r, const struct sockaddr *addr) {
     return p;
 }
 
-/* GetContextFrameRate: the rate the upstream host reports (upstream.c asks it and shows it
- * in its status as "host_rate_hz"), else the configured ring.rate_hz. Not a measured rate:
- * recorders write the answer into take files, and jitter must not change it. */
-static float context_rate(tf_daemon *d) {
-    double hz = 0;
-    if (d->up) {
-        cJSON *u = tf_upstream_status(d->up, uv_hrtime());
-        const cJSON *h = cJSON_GetObjectItemCaseSensitive(u, "host_rate_hz");
-        if (cJSON_IsNumber(h) && h->valuedouble > 0 && h->valuedouble < 1e6)
-            hz = h->valuedouble;
-        cJSON_Delete(u);
-    }
-    return (float)(hz > 0 ? hz : d->cfg.ring.rate_hz);
-}
-
-/* The answer to one GENERAL_REQUEST (protocol.md "Requests answered"): a type and either 4
- * bytes in out (*ret_n) or, for GetFrameOfData, the newest frame in *ret_buf (borrowed). */
+/* The answer to one GENERAL_REQUEST: a type and either 4 bytes in out (*ret_n) or, for
+ * GetFrameOfData, the newest frame in *ret_buf (borrowed). */
 static uint16_t general_reply(tf_relay *r, const uint8_t *p, size_t n, uint8_t out[4],
                               size_t *ret_n, tf_msgbuf **ret_buf) {
-    char cmd[128];
-    size_t len = 0;
-    while (len < n && p[len] != '\0')
-        len++;
-    *ret_n = 0;
+    const tf_host_info host = tf_daemon_host_info(r->d);
+    uint16_t t = tf_general_answer(&host, p, n, out, ret_n);
     *ret_buf = NULL;
-    if (len >= sizeof(cmd))
-        return TF_PKT_UNRECOGNIZED_REQUEST;
-    memcpy(cmd, p, len);
-    cmd[len] = '\0';
-    *ret_n = 4;
-    if (strcmp(cmd, "GetContextFrameRate") == 0) {
-        put_f32(out, context_rate(r->d));
-    } else if (strcmp(cmd, "GetContextAnalogSampleRate") == 0) {
-        put_f32(out, 0.0f);
-    } else if (strcmp(cmd, "GetContextAnalogBitDepth") == 0) {
-        put_u32(out, 16);
-    } else if (strcmp(cmd, "GetUpAxis") == 0) {
-        put_u32(out, RELAY_UP_AXIS_Z);
-    } else if (strcmp(cmd, "GetConversionToMillimeters") == 0) {
-        put_f32(out, 1.0f);
-    } else if (strcmp(cmd, "GetFrameOfData") == 0) {
-        *ret_n = 0;
+    if (t == TF_PKT_FRAME_OF_DATA)
         *ret_buf = r->newest ? r->newest : r->empty_frame;
-        return TF_PKT_FRAME_OF_DATA;
-    } else {
-        *ret_n = 0;
-        return TF_PKT_UNRECOGNIZED_REQUEST;
-    }
-    return TF_PKT_GENERAL_REPLY;
+    return t;
 }
 
 /* ---- requests ---- */

@@ -1490,3 +1490,31 @@ int tf_sdk2_dgram_decode(const uint8_t *dgram, size_t len, uint16_t *ret_type,
     *ret_n = n;
     return 0;
 }
+
+/* ---- GENERAL_REQUEST ---- */
+
+uint16_t tf_general_answer(const tf_host_info *h, const uint8_t *req, size_t n, uint8_t out[4],
+                           size_t *ret_n) {
+    static const char *const cmds[] = {"GetContextFrameRate", "GetContextAnalogSampleRate",
+                                       "GetContextAnalogBitDepth", "GetUpAxis",
+                                       "GetConversionToMillimeters", "GetFrameOfData"};
+    size_t len = 0;
+    while (len < n && req[len] != '\0')
+        len++;
+    *ret_n = 0;
+    size_t which = sizeof(cmds) / sizeof(cmds[0]);
+    for (size_t i = 0; i < sizeof(cmds) / sizeof(cmds[0]); i++)
+        if (strlen(cmds[i]) == len && memcmp(cmds[i], req, len) == 0)
+            which = i;
+    switch (which) {
+    case 0: st_f32(out, h->frame_rate); break;
+    case 1: st_f32(out, h->analog_rate); break;
+    case 2: st_i32(out, h->analog_bits); break;
+    case 3: st_i32(out, h->up_axis); break;
+    case 4: st_f32(out, h->to_mm); break;
+    case 5: return TF_PKT_FRAME_OF_DATA;
+    default: return TF_PKT_UNRECOGNIZED_REQUEST;
+    }
+    *ret_n = 4;
+    return TF_PKT_GENERAL_REPLY;
+}

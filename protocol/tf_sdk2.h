@@ -210,6 +210,21 @@ long tf_errmsg_encode(int32_t code, const char *text, uint8_t *buf, size_t cap);
 int tf_errmsg_decode(int32_t *ret_code, const char **ret_text, const uint8_t *buf,
                      size_t len, tf_decode_err *err);
 
+/* ---- GENERAL_REQUEST (protocol.md "Requests answered") ---- */
+typedef struct tf_host_info {
+    float frame_rate;   /* GetContextFrameRate */
+    float analog_rate;  /* GetContextAnalogSampleRate */
+    int32_t analog_bits; /* GetContextAnalogBitDepth */
+    int32_t up_axis;    /* GetUpAxis: 0 x, 1 y, 2 z */
+    float to_mm;        /* GetConversionToMillimeters */
+} tf_host_info;
+/* Answers one GENERAL_REQUEST payload (a command, NUL-terminated or not): returns
+ * TF_PKT_GENERAL_REPLY with *ret_n = 4 bytes in out, TF_PKT_FRAME_OF_DATA for
+ * GetFrameOfData (the caller replies with its newest frame; *ret_n = 0), or
+ * TF_PKT_UNRECOGNIZED_REQUEST (*ret_n = 0). */
+uint16_t tf_general_answer(const tf_host_info *h, const uint8_t *req, size_t n, uint8_t out[4],
+                           size_t *ret_n);
+
 /* ---- SDK2 datagrams (framing 2): uint16 type, uint16 nBytes, payload ---- */
 #define TF_SDK2_HDR 4
 /* Writes header + payload into buf. Returns the datagram length or a negative code. */

@@ -74,9 +74,6 @@ struct replay {
     uv_tcp_t server;
     uv_udp_t udp;
     uv_timer_t tick;
-    /* --max: pumps once per loop turn. A 0 ms timer re-armed from its own callback would
-     * run again in the same pass and starve I/O (and signals) entirely. */
-    uv_idle_t idle;
     uv_signal_t sigint, sigterm;
     bool have_udp, ending;
     uint64_t drain_start_ns; /* finish(): when the UDP drain began */
@@ -465,7 +462,6 @@ static bool backpressured(const replay *rp) {
 }
 
 static void tick(uv_timer_t *t);
-static void on_idle(uv_idle_t *h);
 
 static void pump(replay *rp) {
     if (!rp->playing || rp->ending)
@@ -474,14 +470,17 @@ static void pump(replay *rp) {
         for (int n = 0; n < MAX_MODE_BATCH && rp->playing && !rp->ending; n++) {
             if (backpressured(rp)) {
                 /* Waiting for the slowest reader: look again in a millisecond. */
-                uv_idle_stop(&rp->idle);
                 uv_timer_start(&rp->tick, tick, 1, 0);
                 return;
             }
             send_frame(rp);
         }
+        /* A 0 ms timer re-armed from its own callback runs again in the same loop pass
+         * (libuv 1.44), so with no backpressure this starves reads and signals until the
+         * take ends; a uv_idle handle instead showed rare stalls of the write queue. Known,
+         * left for issue 6. */
         if (!rp->ending)
-            uv_idle_start(&rp->idle, on_idle);
+            uv_timer_start(&rp->tick, tick, 0, 0);
         return;
     }
     /* Drift-free pacing: frame i is due at start + i * period on the monotonic clock, so
@@ -505,8 +504,6 @@ static void pump(replay *rp) {
 
 static void tick(uv_timer_t *t) { pump(t->data); }
 
-static void on_idle(uv_idle_t *h) { pump(h->data); }
-
 static void maybe_start(replay *rp) {
     if (rp->playing || rp->ending || rp->hellos < (uint64_t)rp->o.wait_clients)
         return;
@@ -518,53 +515,15 @@ static void maybe_start(replay *rp) {
 
 /* ---- requests (both framings) ---- */
 
-static void put_u32(uint8_t *p, uint32_t v) {
-    p[0] = (uint8_t)v;
-    p[1] = (uint8_t)(v >> 8);
-    p[2] = (uint8_t)(v >> 16);
-    p[3] = (uint8_t)(v >> 24);
-}
-
-static void put_f32(uint8_t *p, float f) {
-    uint32_t v;
-    memcpy(&v, &f, sizeof(v));
-    put_u32(p, v);
-}
-
-/* The answer to one GENERAL_REQUEST: a type and either 4 bytes in out (*ret_n) or, for
- * GetFrameOfData, a new reference to the newest frame in *ret_buf. */
+/* The answer to one GENERAL_REQUEST (protocol.md "Requests answered"): a type and either 4
+ * bytes in out (*ret_n) or, for GetFrameOfData, a new reference to the newest frame in
+ * *ret_buf. */
 static uint16_t general_reply(replay *rp, const uint8_t *p, size_t n, uint8_t out[4],
                               size_t *ret_n, tf_msgbuf **ret_buf) {
-    char cmd[128];
-    size_t len = 0;
-    while (len < n && p[len] != '\0')
-        len++;
-    *ret_n = 0;
-    *ret_buf = NULL;
-    if (len >= sizeof(cmd))
-        return TF_PKT_UNRECOGNIZED_REQUEST;
-    memcpy(cmd, p, len);
-    cmd[len] = '\0';
-    *ret_n = 4;
-    if (strcmp(cmd, "GetContextFrameRate") == 0) {
-        put_f32(out, (float)rp->rate);
-    } else if (strcmp(cmd, "GetContextAnalogSampleRate") == 0) {
-        put_f32(out, 0.0f);
-    } else if (strcmp(cmd, "GetContextAnalogBitDepth") == 0) {
-        put_u32(out, 16);
-    } else if (strcmp(cmd, "GetUpAxis") == 0) {
-        put_u32(out, UP_AXIS_Z);
-    } else if (strcmp(cmd, "GetConversionToMillimeters") == 0) {
-        put_f32(out, 1.0f);
-    } else if (strcmp(cmd, "GetFrameOfData") == 0) {
-        *ret_n = 0;
-        *ret_buf = tf_msgbuf_ref(rp->newest);
-        return TF_PKT_FRAME_OF_DATA;
-    } else {
-        *ret_n = 0;
-        return TF_PKT_UNRECOGNIZED_REQUEST;
-    }
-    return TF_PKT_GENERAL_REPLY;
+    const tf_host_info host = {(float)rp->rate, 0.0f, 16, UP_AXIS_Z, 1.0f};
+    uint16_t t = tf_general_answer(&host, p, n, out, ret_n);
+    *ret_buf = t == TF_PKT_FRAME_OF_DATA ? tf_msgbuf_ref(rp->newest) : NULL;
+    return t;
 }
 
 /* ---- TCP clients ---- */
@@ -844,7 +803,6 @@ static void finish(replay *rp) {
     rp->ending = true;
     rp->playing = false;
     uv_timer_stop(&rp->tick);
-    close_handle((uv_handle_t *)&rp->idle);
     close_handle((uv_handle_t *)&rp->server);
     close_handle((uv_handle_t *)&rp->sigint);
     close_handle((uv_handle_t *)&rp->sigterm);
@@ -971,10 +929,8 @@ static int replay_run(int argc, char **argv) {
         goto out_take;
     uv_tcp_init(&rp->loop, &rp->server);
     uv_timer_init(&rp->loop, &rp->tick);
-    uv_idle_init(&rp->loop, &rp->idle);
     uv_signal_init(&rp->loop, &rp->sigint);
     uv_signal_init(&rp->loop, &rp->sigterm);
-    rp->idle.data = rp;
     rp->server.data = rp->tick.data = rp->sigint.data = rp->sigterm.data = rp;
     code = start_network(rp);
     if (code == TF_EXIT_OK)
