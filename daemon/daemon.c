@@ -780,3 +780,45 @@ tf_host_info tf_daemon_host_info(tf_daemon *d) {
     tf_host_info info = {(float)(hz > 0 ? hz : d->cfg.ring.rate_hz), 0.0f, 16, 2, 1.0f};
     return info;
 }
+
+int tf_daemon_make_me(uint8_t out[TF_ME_SIZE]) {
+    tf_me me;
+    memset(&me, 0, sizeof(me));
+    snprintf(me.name, sizeof(me.name), "takefilld %s", TF_VERSION);
+    unsigned maj = 0, min = 0, pat = 0;
+    sscanf(TF_VERSION, "%u.%u.%u", &maj, &min, &pat);
+    /* Stock clients require version[0] = 1 ("Cortex"); the rest carries ours. */
+    me.version[0] = 1;
+    me.version[1] = (uint8_t)maj;
+    me.version[2] = (uint8_t)min;
+    me.version[3] = (uint8_t)pat;
+    return tf_me_encode(&me, out, TF_ME_SIZE) < 0 ? TF_E_ARG : 0;
+}
+
+/* An empty frame and empty definitions answer REQUEST_FRAME and REQUEST_BODYDEFS before
+ * anything arrived, so every request still gets exactly one reply of the expected type. */
+int tf_daemon_make_empties(tf_msgbuf **ret_frame, tf_msgbuf **ret_defs) {
+    tf_frame *f = tf_frame_new();
+    if (!f)
+        return TF_E_NOMEM;
+    f->has_trailer = true;
+    f->delay = 0;
+    tf_msgbuf *fb = NULL, *db = NULL;
+    int r = tf_msgbuf_frame(f, &fb);
+    tf_frame_free(f);
+    if (r < 0)
+        return r;
+    tf_defs defs;
+    tf_defs_init(&defs);
+    r = tf_defs_build(&defs, 0, NULL, NULL, NULL);
+    if (r == 0)
+        r = tf_msgbuf_defs(&defs, &db);
+    tf_defs_done(&defs);
+    if (r < 0) {
+        tf_msgbuf_unref(fb);
+        return r;
+    }
+    *ret_frame = fb;
+    *ret_defs = db;
+    return 0;
+}

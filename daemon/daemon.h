@@ -149,6 +149,13 @@ int tf_daemon_reload(tf_daemon *d, char *why, size_t why_cap);
 /* What GENERAL_REQUEST answers report for this daemon (downstream and relay). */
 tf_host_info tf_daemon_host_info(tf_daemon *d);
 
+/* The HERE_I_AM payload downstream and the relay send ("takefilld VERSION", version[0] = 1
+ * as stock clients require). */
+int tf_daemon_make_me(uint8_t out[TF_ME_SIZE]);
+/* An empty frame and empty definitions, encoded: the answers to REQUEST_FRAME and
+ * REQUEST_BODYDEFS before anything arrived, so every request gets one reply of its type. */
+int tf_daemon_make_empties(tf_msgbuf **ret_frame, tf_msgbuf **ret_defs);
+
 /* ---- status (control socket) ---- */
 /* The whole status object {"v":1, "server":..., "upstream":..., ...} or one section. */
 cJSON *tf_daemon_status_json(tf_daemon *d, const char *section);

@@ -7,7 +7,6 @@
 
 #include "daemon.h"
 #include "tf_error.h"
-#include "tf_version.h"
 
 /* Peers remembered for the HERE_I_AM rule; forgetting one costs it an unasked HERE_I_AM
  * (safe), never a missing reply. */
@@ -56,46 +55,7 @@ struct tf_relay {
 
 /* ---- helpers ---- */
 
-static int make_me(uint8_t out[TF_ME_SIZE]) {
-    tf_me me;
-    memset(&me, 0, sizeof(me));
-    snprintf(me.name, sizeof(me.name), "takefilld %s", TF_VERSION);
-    unsigned maj = 0, min = 0, pat = 0;
-    sscanf(TF_VERSION, "%u.%u.%u", &maj, &min, &pat);
-    /* Stock clients require version[0] = 1 ("Cortex"); no other byte is checked. */
-    me.version[0] = 1;
-    me.version[1] = (uint8_t)maj;
-    me.version[2] = (uint8_t)min;
-    me.version[3] = (uint8_t)pat;
-    return tf_me_encode(&me, out, TF_ME_SIZE) < 0 ? TF_E_ARG : 0;
-}
 
-/* Answers before anything arrived: one reply of the expected type, with nothing in it. */
-static int make_empties(tf_msgbuf **ret_frame, tf_msgbuf **ret_defs) {
-    tf_frame *f = tf_frame_new();
-    if (!f)
-        return TF_E_NOMEM;
-    f->has_trailer = true;
-    f->delay = 0;
-    tf_msgbuf *fb = NULL, *db = NULL;
-    int r = tf_msgbuf_frame(f, &fb);
-    tf_frame_free(f);
-    if (r < 0)
-        return r;
-    tf_defs defs;
-    tf_defs_init(&defs);
-    r = tf_defs_build(&defs, 0, NULL, NULL, NULL);
-    if (r == 0)
-        r = tf_msgbuf_defs(&defs, &db);
-    tf_defs_done(&defs);
-    if (r < 0) {
-        tf_msgbuf_unref(fb);
-        return r;
-    }
-    *ret_frame = fb;
-    *ret_defs = db;
-    return 0;
-}
 
 static relay_peer *peer_find(tf_relay *r, const struct sockaddr *addr) {
     for (unsigned i = 0; i < RELAY_PEERS; i++) {
@@ -369,9 +329,9 @@ int tf_relay_new(tf_daemon *d, tf_relay **ret) {
     if (!r)
         return TF_E_NOMEM;
     r->d = d;
-    int e = make_me(r->me);
+    int e = tf_daemon_make_me(r->me);
     if (e == 0)
-        e = make_empties(&r->empty_frame, &r->empty_defs);
+        e = tf_daemon_make_empties(&r->empty_frame, &r->empty_defs);
     if (e == 0 && !(r->trim = tf_frame_new()))
         e = TF_E_NOMEM;
     if (e < 0) {
