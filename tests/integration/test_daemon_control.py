@@ -22,6 +22,8 @@ import time
 import traceback
 
 sys.dont_write_bytecode = True  # no __pycache__ in the source tree
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import proc  # noqa: E402
 
 TAKEFILL = os.environ.get("TAKEFILL", "")
 TAKEFILLD = os.environ.get("TAKEFILLD", "")
@@ -30,7 +32,6 @@ DATA = os.environ.get("TF_TESTDATA", os.path.join(HERE, "..", "data"))
 DAEMON_H = os.path.join(HERE, "..", "..", "daemon", "daemon.h")
 # Socket paths must fit sun_path (108 bytes): a short temporary directory.
 TMP = tempfile.mkdtemp(prefix="tf-ctl-", dir="/tmp")
-PROCS: list[subprocess.Popen] = []
 # Daemons started by start_daemon: after a case that passed, each must stop cleanly on
 # SIGTERM (exit 0, which also covers the sanitizers' leak check) and remove its socket.
 DAEMONS: list[tuple[subprocess.Popen, str]] = []
@@ -73,32 +74,18 @@ def counter_names() -> list[str]:
 
 
 # ---------------------------------------------------------------- processes
+_P = proc.Procs(TMP)
+PROCS = _P.procs
+stderr_of = proc.stderr_of
+kill_all = _P.kill_all
+
+
 def spawn(exe: str, args: list[str], name: str, env=None) -> subprocess.Popen:
-    err = open(os.path.join(TMP, name + ".err"), "wb")
-    p = subprocess.Popen([exe] + args, stdout=subprocess.PIPE, stderr=err,
-                         stdin=subprocess.DEVNULL, env=env)
-    p.err_path = err.name  # type: ignore[attr-defined]
-    err.close()
-    PROCS.append(p)
-    return p
+    return _P.spawn([exe] + args, name, env)
 
 
-def stderr_of(p: subprocess.Popen) -> str:
-    with open(p.err_path, "rb") as f:  # type: ignore[attr-defined]
-        return f.read().decode("utf-8", "replace")
-
-
-def kill_all() -> None:
-    while PROCS:
-        p = PROCS.pop()
-        if p.poll() is None:
-            p.kill()
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pass
-        if p.stdout:
-            p.stdout.close()
+def read_lines(p: subprocess.Popen, n: int, what: str, timeout: float = 10.0) -> list[str]:
+    return proc.read_lines(p, n, timeout, what)
 
 
 def stop_daemons() -> None:
@@ -112,25 +99,6 @@ def stop_daemons() -> None:
             raise AssertionError(f"takefilld did not stop within 10 s of SIGTERM")
         assert rc == 0, f"takefilld exited {rc}: {stderr_of(p)[-2000:]}"
         assert not os.path.exists(path), f"{path} left behind"
-
-
-def read_lines(p: subprocess.Popen, n: int, what: str, timeout: float = 10.0) -> list[str]:
-    """The first n lines the process prints on stdout, within timeout."""
-    buf = b""
-    deadline = time.monotonic() + timeout
-    fd = p.stdout.fileno()
-    while buf.count(b"\n") < n:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError(f"{what}: {n} lines not printed within {timeout} s "
-                                 f"(got {buf!r}); stderr: {stderr_of(p)}")
-        r, _, _ = select.select([fd], [], [], left)
-        if r:
-            chunk = os.read(fd, 4096)
-            if not chunk:
-                raise AssertionError(f"{what} exited (rc {p.wait()}): {stderr_of(p)}")
-            buf += chunk
-    return buf.decode().split("\n")[:n]
 
 
 def start_replay(name: str = "replay") -> int:

@@ -39,14 +39,13 @@ import traceback
 
 sys.dont_write_bytecode = True  # no __pycache__ in the source tree
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import proc  # noqa: E402
 import sdk2wire as w  # noqa: E402
 
 TAKEFILL = os.environ.get("TAKEFILL", "")
 TAKEFILLD = os.environ.get("TAKEFILLD", "")
 DATA = os.environ.get("TF_TESTDATA", os.path.join(os.path.dirname(__file__), "..", "data"))
 TMP = tempfile.mkdtemp(prefix="tf-daemon-fanout-")
-PROCS: list[subprocess.Popen] = []
-SOCKS: list[socket.socket] = []
 
 TAKE_A = "Gait.trc"          # 1 body, 66 markers, 487 frames at 100 Hz
 TAKE_B = "walk_free_01.trc"  # 1 body, 41 markers, 73 frames at 60 Hz
@@ -99,62 +98,25 @@ def wait_for(pred, timeout: float, what: str, step: float = 0.02):
 
 
 # ---------------------------------------------------------------- processes
-def spawn(exe: str, args: list[str], name: str) -> subprocess.Popen:
-    err = open(os.path.join(TMP, name + ".err"), "wb")
-    p = subprocess.Popen([exe] + args, stdout=subprocess.PIPE, stderr=err,
-                         stdin=subprocess.DEVNULL)
-    p.err_path = err.name  # type: ignore[attr-defined]
-    err.close()
-    PROCS.append(p)
-    return p
+_P = proc.Procs(TMP)
+PROCS = _P.procs
+SOCKS = _P.socks
+kill_all = _P.kill_all
 
 
 def stderr_of(p: subprocess.Popen) -> str:
-    with open(p.err_path, "rb") as f:  # type: ignore[attr-defined]
-        return f.read().decode("utf-8", "replace")[-4000:]
+    return proc.stderr_of(p, 4000)
 
 
-def kill(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        try:
-            p.send_signal(signal.SIGCONT)  # a stopped process cannot die of SIGKILL's wait
-        except ProcessLookupError:
-            pass
-        p.kill()
-    try:
-        p.wait(timeout=5)
-    except subprocess.TimeoutExpired:
-        pass
-    if p.stdout:
-        p.stdout.close()
+def spawn(exe: str, args: list[str], name: str) -> subprocess.Popen:
+    return _P.spawn([exe] + args, name)
 
 
-def kill_all() -> None:
-    while SOCKS:
-        try:
-            SOCKS.pop().close()
-        except OSError:
-            pass
-    while PROCS:
-        kill(PROCS.pop())
+kill = proc.kill
 
 
 def read_lines(p: subprocess.Popen, n: int, timeout: float = 10.0) -> list[str]:
-    """The first n lines the process prints on stdout, within timeout."""
-    buf = b""
-    deadline = time.monotonic() + timeout
-    fd = p.stdout.fileno()
-    while buf.count(b"\n") < n:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise Fail(f"only {buf!r} on stdout within {timeout} s; stderr: {stderr_of(p)}")
-        r, _, _ = select.select([fd], [], [], left)
-        if r:
-            chunk = os.read(fd, 4096)
-            if not chunk:
-                raise Fail(f"exited (rc {p.wait()}) after {buf!r}: {stderr_of(p)}")
-            buf += chunk
-    return buf.decode().split("\n")[:n]
+    return proc.read_lines(p, n, timeout, exc=Fail)
 
 
 def start_replay(take: str, port: int, extra: list[str], name: str):

@@ -24,14 +24,13 @@ import traceback
 
 sys.dont_write_bytecode = True  # no __pycache__ in the source tree
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import proc  # noqa: E402
 import sdk2wire as w  # noqa: E402
 
 TAKEFILL = os.environ.get("TAKEFILL", "")
 TAKEFILLD = os.environ.get("TAKEFILLD", "")
 DATA = os.environ.get("TF_TESTDATA", os.path.join(os.path.dirname(__file__), "..", "data"))
 TMP = tempfile.mkdtemp(prefix="tf-daemon-ingest-")
-PROCS: list[subprocess.Popen] = []
-SOCKS: list[socket.socket] = []
 
 
 class Skip(Exception):
@@ -51,65 +50,25 @@ def tmp(name: str) -> str:
 
 
 # ---------------------------------------------------------------- processes
+_P = proc.Procs(TMP)
+PROCS = _P.procs
+SOCKS = _P.socks
+stderr_of = proc.stderr_of
+kill_all = _P.kill_all
+
+
 def spawn(exe: str, args: list[str], name: str, env: dict | None = None) -> subprocess.Popen:
-    err = open(tmp(name + ".err"), "wb")
     full_env = dict(os.environ)
     # A test must never talk to a real systemd: only the notify case sets this.
-    full_env.pop("NOTIFY_SOCKET", None)
-    full_env.pop("WATCHDOG_USEC", None)
-    full_env.pop("WATCHDOG_PID", None)
-    full_env.pop("RUNTIME_DIRECTORY", None)
+    for key in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "RUNTIME_DIRECTORY"):
+        full_env.pop(key, None)
     if env:
         full_env.update(env)
-    p = subprocess.Popen([exe] + args, stdout=subprocess.PIPE, stderr=err,
-                         stdin=subprocess.DEVNULL, env=full_env)
-    p.err_path = err.name  # type: ignore[attr-defined]
-    p.name = name  # type: ignore[attr-defined]
-    err.close()
-    PROCS.append(p)
-    return p
-
-
-def stderr_of(p: subprocess.Popen) -> str:
-    with open(p.err_path, "rb") as f:  # type: ignore[attr-defined]
-        return f.read().decode("utf-8", "replace")
-
-
-def kill_all() -> None:
-    while PROCS:
-        p = PROCS.pop()
-        if p.poll() is None:
-            p.kill()
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pass
-        if p.stdout:
-            p.stdout.close()
-    while SOCKS:
-        try:
-            SOCKS.pop().close()
-        except OSError:
-            pass
+    return _P.spawn([exe] + args, name, full_env)
 
 
 def read_lines(p: subprocess.Popen, n: int, timeout: float = 10.0) -> list[str]:
-    """The first n lines the process prints on stdout, within timeout."""
-    buf = b""
-    deadline = time.monotonic() + timeout
-    fd = p.stdout.fileno()
-    while buf.count(b"\n") < n:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError(f"{p.name}: {n} stdout lines not printed within {timeout} s; "
-                                 f"stderr: {stderr_of(p)[-2000:]}")
-        r, _, _ = select.select([fd], [], [], left)
-        if r:
-            chunk = os.read(fd, 4096)
-            if not chunk:
-                raise AssertionError(f"{p.name} exited (rc {p.wait()}): {stderr_of(p)[-2000:]}")
-            buf += chunk
-    return buf.decode().split("\n")[:n]
+    return proc.read_lines(p, n, timeout)
 
 
 def wait_exit(p: subprocess.Popen, timeout: float, what: str) -> int:

@@ -22,12 +22,12 @@ import traceback
 
 sys.dont_write_bytecode = True  # no __pycache__ in the source tree
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import proc  # noqa: E402
 import sdk2wire as w  # noqa: E402
 
 TAKEFILL = os.environ.get("TAKEFILL", "")
 DATA = os.environ.get("TF_TESTDATA", os.path.join(os.path.dirname(__file__), "..", "data"))
 TMP = tempfile.mkdtemp(prefix="tf-replay-record-")
-PROCS: list[subprocess.Popen] = []
 
 
 class Skip(Exception):
@@ -43,50 +43,18 @@ def data(name: str) -> str:
 
 
 # ---------------------------------------------------------------- processes
+_P = proc.Procs(TMP)
+PROCS = _P.procs
+stderr_of = proc.stderr_of
+kill_all = _P.kill_all
+
+
 def spawn(args: list[str], name: str) -> subprocess.Popen:
-    err = open(os.path.join(TMP, name + ".err"), "wb")
-    p = subprocess.Popen([TAKEFILL] + args, stdout=subprocess.PIPE, stderr=err,
-                         stdin=subprocess.DEVNULL)
-    p.err_path = err.name  # type: ignore[attr-defined]
-    err.close()
-    PROCS.append(p)
-    return p
-
-
-def stderr_of(p: subprocess.Popen) -> str:
-    with open(p.err_path, "rb") as f:  # type: ignore[attr-defined]
-        return f.read().decode("utf-8", "replace")
-
-
-def kill_all() -> None:
-    while PROCS:
-        p = PROCS.pop()
-        if p.poll() is None:
-            p.kill()
-        try:
-            p.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pass
-        if p.stdout:
-            p.stdout.close()
+    return _P.spawn([TAKEFILL] + args, name)
 
 
 def read_lines(p: subprocess.Popen, n: int, timeout: float = 10.0) -> list[str]:
-    """The first n lines the process prints on stdout, within timeout."""
-    buf = b""
-    deadline = time.monotonic() + timeout
-    fd = p.stdout.fileno()
-    while buf.count(b"\n") < n:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise AssertionError(f"no 'listening' line within {timeout} s; stderr: {stderr_of(p)}")
-        r, _, _ = select.select([fd], [], [], left)
-        if r:
-            chunk = os.read(fd, 4096)
-            if not chunk:
-                raise AssertionError(f"replay exited (rc {p.wait()}): {stderr_of(p)}")
-            buf += chunk
-    return buf.decode().split("\n")[:n]
+    return proc.read_lines(p, n, timeout)
 
 
 def start_replay(args: list[str], name: str = "replay", sdk2: bool = False):
