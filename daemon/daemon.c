@@ -765,19 +765,13 @@ cJSON *tf_daemon_status_json(tf_daemon *d, const char *section) {
     return root;
 }
 
-/* GetContextFrameRate answers the rate the upstream host reports (upstream.c asks it and
- * shows it in its status as "host_rate_hz"), else the configured ring.rate_hz. Not a
- * measured rate: recorders write the answer into take files, and jitter must not change it. */
+/* GetContextFrameRate answers the rate the upstream host reported, else the configured
+ * ring.rate_hz. Not a measured rate: recorders write the answer into take files, and jitter
+ * must not change it. */
 tf_host_info tf_daemon_host_info(tf_daemon *d) {
-    double hz = 0;
-    if (d->up) {
-        cJSON *u = tf_upstream_status(d->up, uv_hrtime());
-        const cJSON *h = cJSON_GetObjectItemCaseSensitive(u, "host_rate_hz");
-        if (cJSON_IsNumber(h) && h->valuedouble > 0 && h->valuedouble < 1e6)
-            hz = h->valuedouble;
-        cJSON_Delete(u);
-    }
-    tf_host_info info = {(float)(hz > 0 ? hz : d->cfg.ring.rate_hz), 0.0f, 16, 2, 1.0f};
+    double hz = d->upstream_rate_hz > 0 && d->upstream_rate_hz < 1e6 ? d->upstream_rate_hz
+                                                                     : d->cfg.ring.rate_hz;
+    tf_host_info info = {(float)hz, 0.0f, 16, 2, 1.0f};
     return info;
 }
 
