@@ -73,6 +73,21 @@ void tf_fill_params_default(tf_fill_params *p) {
     p->n_proxies = 2;
 }
 
+void tf_fill_params_live(tf_fill_params *p, double k, double context_max_s, double rate_hz) {
+    tf_fill_params_default(p);
+    p->k = k;
+    double frames = context_max_s * rate_hz;
+    if (!isfinite(frames) || frames <= 0)
+        p->context_max = 0;
+    else
+        p->context_max = frames >= (double)UINT32_MAX ? UINT32_MAX : (uint32_t)lround(frames);
+    p->window_only = true;
+}
+
+tf_fill_method tf_fill_live_method(tf_fill_method method, uint32_t length, uint32_t short_max) {
+    return length <= short_max ? TF_FILL_SPLINE : method;
+}
+
 void tf_fill_window(const tf_fill_job *job, uint32_t *ret_t0, uint32_t *ret_t3) {
     double len = (double)(job->t2 - job->t1);
     double side = job->p->k * (len > 1 ? len : 1);
@@ -159,11 +174,33 @@ int tf_fill(tf_fill_method method, const tf_fill_job *job, float *ret_xyz, tf_fi
         snprintf(rep->why, sizeof(rep->why), "%s needs a solo take", tf_fill_method_name(method));
         return rep->code = TF_E_ARG;
     }
+    /* Live: a view of rows t0..t3 (no copy), so the method cannot read past the context
+     * the daemon waited for. */
+    tf_take crop;
+    tf_fill_job cjob;
+    uint32_t t0 = 0, t3;
+    if (job->p && job->p->window_only) {
+        tf_fill_window(job, &t0, &t3);
+        crop = *a;
+        crop.n_frames = t3 - t0 + 1;
+        crop.xyz = a->xyz + (size_t)t0 * a->n_markers * 3;
+        crop.first_frame = a->first_frame + (int32_t)t0;
+        cjob = *job;
+        cjob.a = &crop;
+        cjob.t1 = job->t1 - t0;
+        cjob.t2 = job->t2 - t0;
+        job = &cjob;
+        a = &crop; /* the seam below reads the same rows */
+    }
     size_t n = (size_t)(job->t2 - job->t1) + 3;
     double *out = malloc(n * 3 * sizeof(*out));
     if (!out)
         return rep->code = TF_E_NOMEM;
     int r = fn(job, out, rep);
+    if (t0 && (rep->method == TF_FILL_PAPER || rep->method == TF_FILL_SOLO)) {
+        rep->t0 += t0; /* back to rows of the caller's take */
+        rep->t3 += t0;
+    }
     if (r == 0) {
         for (size_t i = 0; i < n * 3; i++)
             if (!isfinite(out[i])) {

@@ -9,9 +9,6 @@
 
 /* The function behind a method (NULL for an unknown one). */
 tf_fill_fn tf_fill_method_fn(tf_fill_method m);
-/* A report as tf_fill() starts one: what a method does not set reads "not applicable" (NaN,
- * -1); rep->steps and rep->cap_steps are kept. */
-void tf_fill_report_init(tf_fill_report *rep, tf_fill_method m);
 
 /* The solo take's time warp, kept apart from the fill so `auto` computes it once and reuses
  * it for its proxy spans and for the final fill (fill_solo.c). exclude[i] != 0 keeps A

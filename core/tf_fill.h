@@ -65,9 +65,20 @@ typedef struct tf_fill_params {
     uint32_t n_neighbours;    /* neighbours for the per-frame local rigid fit: 4 */
     /* auto */
     uint32_t n_proxies;       /* proxy spans tried per candidate: 2 */
+    /* Live: the method sees only the window t0..t3 above (tf_fill crops the take to it),
+     * which is all the daemon has when the span's context has arrived. false (offline
+     * default): the whole take. */
+    bool window_only;
 } tf_fill_params;
 
 void tf_fill_params_default(tf_fill_params *p);
+/* The daemon's parameters, shared with `takefill fill --live` so both fill a span from
+ * the same rows: the defaults, then k, context_max = round(context_max_s * rate_hz) frames
+ * (0 = no cap) and window_only. */
+void tf_fill_params_live(tf_fill_params *p, double k, double context_max_s, double rate_hz);
+/* Which method fills a span of `length` frames live: spline up to short_max frames, else
+ * `method`. */
+tf_fill_method tf_fill_live_method(tf_fill_method method, uint32_t length, uint32_t short_max);
 
 /* One step of the paper's sigma sweep (for Table 2). */
 typedef struct tf_paper_step {
@@ -103,6 +114,10 @@ typedef struct tf_fill_report {
     char why[160];            /* one sentence: what was chosen and why, or what failed */
 } tf_fill_report;
 
+/* A report as tf_fill() starts one: what a method does not set reads "not applicable" (NaN,
+ * -1); rep->steps and rep->cap_steps are kept. */
+void tf_fill_report_init(tf_fill_report *rep, tf_fill_method m);
+
 /* What a method is given. `a` holds m missing over t1..t2 (and perhaps other markers too:
  * a cluster). `b` is the solo take or NULL; b_map[i] is the B marker for A marker i, or -1. */
 typedef struct tf_fill_job {
@@ -114,7 +129,7 @@ typedef struct tf_fill_job {
     const tf_fill_params *p;
 } tf_fill_job;
 
-/* Fills m over t1..t2: writes 3 * (t2 - t1 + 1) floats to ret_xyz and the report. Methods
+/* Fills m over t1..t2 (with p->window_only, from rows t0..t3 of A only): writes 3 * (t2 - t1 + 1) floats to ret_xyz and the report. Methods
  * compute their prediction over t1-1 .. t2+1 (where A is known); the common seam step then
  * adds a linear offset ramp so the fill meets A at both ends, and reports the jump.
  * Returns 0, or a negative code (TF_E_ARG for a span that is not interior or a method

@@ -17,7 +17,8 @@
 /* The protocol, as `takefill status` and scripts see it:
  *
  *   request   one JSON object per line: {"cmd":"status"} with an optional
- *             "section":"upstream"; {"cmd":"spans"}, {"cmd":"clients"}, {"cmd":"config"}
+ *             "section":"upstream"; {"cmd":"spans"}, {"cmd":"fill"}, {"cmd":"clients"},
+ *             {"cmd":"config"}
  *             (the status section of that name); {"cmd":"reload"}. An optional "id" (any
  *             JSON value) is copied into the reply. Other keys are refused, so a typo never
  *             silently returns the whole status. A trailing "\r" and blank lines are
@@ -378,7 +379,7 @@ static void do_reload(ctl_client *cl, const cJSON *req) {
     client_send(cl, r);
 }
 
-static const char *const commands[] = {"status", "spans", "clients", "config", "reload"};
+static const char *const commands[] = {"status", "spans", "fill", "clients", "config", "reload"};
 #define N_COMMANDS (sizeof(commands) / sizeof(commands[0]))
 
 static bool is_blank(char ch) { return ch == ' ' || ch == '\t' || ch == '\r' || ch == '\n'; }
@@ -439,7 +440,7 @@ static void handle_line(ctl_client *cl, const char *line, size_t len) {
         k++;
     if (k == N_COMMANDS) {
         refuse(cl, req, "unknown_command",
-               "unknown command '%.64s' (commands: status, spans, clients, config, reload)",
+               "unknown command '%.64s' (commands: status, spans, fill, clients, config, reload)",
                name);
         goto out;
     }
@@ -459,7 +460,7 @@ static void handle_line(ctl_client *cl, const char *line, size_t len) {
     else if (strcmp(name, "status") == 0)
         do_status(cl, req, name, section ? section->valuestring : NULL);
     else
-        do_status(cl, req, name, name); /* spans, clients, config: that section */
+        do_status(cl, req, name, name); /* spans, fill, clients, config: that section */
 out:
     cJSON_Delete(req);
 }

@@ -35,23 +35,39 @@ void tf_daemon_init(tf_daemon *d, uv_loop_t *loop) {
     tf_dlog_init(&d->log, TF_LOG_INFO);
 }
 
-static void record_span(tf_daemon *d, uint32_t body, const tf_span *s) {
+/* Records an ended span; returns its history index. */
+static uint64_t record_span(tf_daemon *d, uint32_t body, const tf_span *s) {
     tf_span_record *r = &d->span_hist[d->spans_ended % TF_SPAN_HISTORY];
+    memset(r, 0, sizeof(*r));
     r->body = body;
     r->generation = d->generation;
     r->span = *s;
-    d->spans_ended++;
+    tf_span_fill *f = &r->fill;
+    f->method = -1;
+    for (int i = 0; i < 4; i++)
+        f->refs[i] = -1;
+    f->sigma = f->corr_rate = f->seam_jump = f->residual = NAN;
+    f->compute_ms = f->queue_ms = f->delay_ms = NAN;
+    return d->spans_ended++;
 }
 
-/* Takes every ended span off body b's queue. Until the fill exists (issue 5) a closed span
- * is released unfilled with reason NO_SOLO, so the counters add up and status shows why. */
+tf_span_record *tf_daemon_span_record(tf_daemon *d, uint64_t index) {
+    if (index >= d->spans_ended || d->spans_ended - index > TF_SPAN_HISTORY)
+        return NULL;
+    return &d->span_hist[index % TF_SPAN_HISTORY];
+}
+
+/* Takes every ended span off body b's queue into the history; closed ones go to the
+ * filler (without one, as in `--check-config` runs, they are released NO_SOLO). */
 static void drain_spans(tf_daemon *d, uint32_t b, uint64_t now_ns) {
     tf_spans *sp = d->bodies[b].spans;
     tf_span s;
     while (tf_spans_take(sp, &s)) {
-        if (s.state == TF_SPAN_CLOSED)
+        if (s.state == TF_SPAN_CLOSED && !d->filler)
             tf_spans_release(sp, &s, TF_SPAN_R_NO_SOLO, now_ns);
-        record_span(d, b, &s);
+        uint64_t hist = record_span(d, b, &s);
+        if (d->filler)
+            tf_filler_on_span(d->filler, b, &s, hist, now_ns);
         if (d->log.level >= TF_LOG_DEBUG) {
             const tf_bodydef *bd = &d->defs.bodies[b];
             tf_log_rl(&d->log, &rl_spans, now_ns, TF_LOG_DEBUG, TF_LG_SPANS,
@@ -260,6 +276,8 @@ int tf_daemon_reload(tf_daemon *d, char *why, size_t why_cap) {
         d->log.level = (tf_log_level)level;
     if (upstream_changed && d->up)
         tf_upstream_reconfigure(d->up);
+    /* Before the old config goes: the filler's bodies point at its solo entries. */
+    tf_filler_reconfigure(d->filler);
     tf_config_done(&old);
     d->counters.reloads++;
     char a[400], b[400];
@@ -332,6 +350,7 @@ void tf_daemon_on_defs(tf_daemon *d, const tf_defs *defs, uint64_t now_ns) {
         return;
     }
     bool change = d->have_defs;
+    tf_filler_reset(d->filler, now_ns);
     bodies_free(d, now_ns);
     tf_defs_done(&d->defs);
     d->defs = copy;
@@ -349,6 +368,7 @@ void tf_daemon_on_defs(tf_daemon *d, const tf_defs *defs, uint64_t now_ns) {
            d->generation, d->defs.n_bodies, d->defs.n_bodies == 1 ? "y" : "ies",
            (unsigned long long)markers, d->defs.n_bodies ? ", first body " : "",
            d->defs.n_bodies ? d->defs.bodies[0].name : "");
+    d->seq = 0;
     if (defs_within_limits(d, &d->defs))
         bodies_build(d);
     else
@@ -356,6 +376,7 @@ void tf_daemon_on_defs(tf_daemon *d, const tf_defs *defs, uint64_t now_ns) {
                "the definitions pass limits.max_bodies (%u) or limits.max_markers (%u): "
                "their frames will be dropped",
                d->cfg.limits.max_bodies, d->cfg.limits.max_markers);
+    tf_filler_on_defs(d->filler);
     if (d->down)
         tf_downstream_defs_changed(d->down);
 }
@@ -436,9 +457,12 @@ int tf_daemon_on_frame(tf_daemon *d, tf_frame *f, uint64_t now_ns) {
         tf_log_rl(&d->log, &rl_shape, now_ns, TF_LOG_WARN, TF_LG_UPSTREAM, "dropped: %s", why);
         return TF_E_COUNT;
     }
+    uint64_t frame_seq = d->seq++;
     for (uint32_t b = 0; b < f->n_bodies; b++) {
         tf_body_state *bs = &d->bodies[b];
         uint64_t seq;
+        /* Every ring was built with the definitions and takes every accepted frame, so
+         * its seq is frame_seq. */
         if (!bs->ring || tf_ring_push_frame(bs->ring, f, b, now_ns, &seq) < 0)
             continue;
         tf_spans_update(bs->spans, bs->ring, seq, now_ns);
@@ -453,17 +477,16 @@ int tf_daemon_on_frame(tf_daemon *d, tf_frame *f, uint64_t now_ns) {
         d->counters.drop_encode++;
         tf_log_rl(&d->log, &rl_encode, now_ns, TF_LOG_WARN, TF_LG_FANOUT,
                   "frame %d dropped: cannot encode it: %s", f->iframe, tf_strerror(r));
+        /* The corrected channel keeps its numbering: the seq goes through, empty. */
+        tf_filler_on_frame(d->filler, frame_seq, NULL, now_ns);
         return 0;
     }
-    /* Encoded once, written to every client of both channels; the corrected channel
-     * carries the live frames until the fill exists. */
-    if (d->down) {
+    /* Encoded once and written to every live client; the same bytes are held for the
+     * corrected channel, which re-encodes only frames that get a fill written in. */
+    if (d->down)
         tf_downstream_broadcast(d->down, 0, buf);
-        tf_downstream_broadcast(d->down, 1, buf);
-    }
-    if (d->relay)
-        tf_relay_broadcast(d->relay, d->out);
     d->counters.frames_live++;
+    tf_filler_on_frame(d->filler, frame_seq, buf, now_ns);
     tf_msgbuf_unref(buf);
     return 0;
 }
@@ -474,6 +497,9 @@ void tf_daemon_on_upstream_state(tf_daemon *d, const char *state, const char *de
     bool routine = strcmp(state, "connecting") == 0 || strcmp(state, "backoff") == 0;
     tf_log(&d->log, routine ? TF_LOG_DEBUG : TF_LOG_INFO, TF_LG_UPSTREAM, "upstream %s%s%s", state,
            detail && detail[0] ? ": " : "", detail ? detail : "");
+    /* Frames have stopped: spans waiting for context after their gap get what there is. */
+    if (strcmp(state, "streaming") != 0 && strcmp(state, "handshake") != 0)
+        tf_filler_on_upstream_idle(d->filler, uv_hrtime());
     char msg[400];
     snprintf(msg, sizeof(msg), "STATUS=upstream %s%s%s", state, detail && detail[0] ? ": " : "",
              detail ? detail : "");
@@ -598,6 +624,11 @@ static void span_json(tf_daemon *d, jb *j, cJSON *e, uint32_t body, uint32_t gen
         jnum(j, e, "ended_s_ago", round((double)(now - s->close_ns) / 1e6) / 1e3);
 }
 
+static void record_json(tf_daemon *d, jb *j, cJSON *e, const tf_span_record *r, uint64_t now) {
+    span_json(d, j, e, r->body, r->generation, &r->span, now);
+    tf_filler_span_json(d, r, e);
+}
+
 static void sec_spans(tf_daemon *d, jb *j, cJSON *o, uint64_t now, bool detail) {
     tf_spans_counters sum;
     memset(&sum, 0, sizeof(sum));
@@ -674,7 +705,7 @@ static void sec_spans(tf_daemon *d, jb *j, cJSON *o, uint64_t now, bool detail) 
         const tf_span_record *r = &d->span_hist[i % TF_SPAN_HISTORY];
         cJSON *e = jitem(j, hist_list);
         if (e)
-            span_json(d, j, e, r->body, r->generation, &r->span, now);
+            record_json(d, j, e, r, now);
     }
 }
 
@@ -691,7 +722,7 @@ static void sec_counters(tf_daemon *d, jb *j, cJSON *o, uint64_t now, bool detai
 #undef TF_DCOUNTER_JSON
 }
 
-typedef enum { SEC_OWN, SEC_UPSTREAM, SEC_CLIENTS, SEC_RELAY, SEC_CONFIG } sec_kind;
+typedef enum { SEC_OWN, SEC_UPSTREAM, SEC_CLIENTS, SEC_RELAY, SEC_FILL, SEC_CONFIG } sec_kind;
 
 static const struct {
     const char *name;
@@ -700,6 +731,7 @@ static const struct {
 } sections[] = {
     {"server", SEC_OWN, sec_server},     {"upstream", SEC_UPSTREAM, NULL},
     {"ring", SEC_OWN, sec_ring},         {"spans", SEC_OWN, sec_spans},
+    {"fill", SEC_FILL, NULL},
     {"clients", SEC_CLIENTS, NULL},      {"relay", SEC_RELAY, NULL},
     {"config", SEC_CONFIG, NULL},        {"counters", SEC_OWN, sec_counters},
 };
@@ -733,6 +765,9 @@ static void add_section(tf_daemon *d, jb *j, cJSON *root, size_t i, uint64_t now
     case SEC_RELAY:
         o = d->relay ? tf_relay_status(d->relay) : absent(d->cfg.relay.enabled ? "not running"
                                                                                 : "disabled");
+        break;
+    case SEC_FILL:
+        o = d->filler ? tf_filler_status(d->filler, now) : absent("not running");
         break;
     case SEC_CONFIG:
         o = tf_config_to_json(&d->cfg);

@@ -24,6 +24,8 @@
 #define TF_DCOUNTER_MAP(X)                                                                  \
     X(frames_in, "frames decoded from upstream")                                          \
     X(frames_live, "frames released on the live channel")                                 \
+    X(frames_corrected, "frames released on the corrected channel")                       \
+    X(patches_sent, "PATCH messages sent on the corrected channel (fills that landed late)") \
     X(drop_no_defs, "frames dropped: they arrived before any BODYDEFS")                   \
     X(drop_shape, "frames dropped: bodies or marker counts differ from BODYDEFS")         \
     X(drop_limits, "frames dropped: more bodies or markers than limits.*")                \
@@ -58,6 +60,7 @@ typedef struct tf_upstream tf_upstream;
 typedef struct tf_downstream tf_downstream;
 typedef struct tf_relay tf_relay;
 typedef struct tf_control tf_control;
+typedef struct tf_filler tf_filler;
 
 /* A command-line override (main.c), applied over the config file at start and again on
  * every reload, so that SIGHUP never drops a flag: path is a config key ("upstream.url")
@@ -67,12 +70,27 @@ typedef struct tf_override {
     const char *value;
 } tf_override;
 
+/* What the fill did with an ended span (fill.c keeps it up to date until the span's
+ * corrected values have gone out). */
+typedef struct tf_span_fill {
+    int method;               /* the tf_fill_method that produced the fill; -1: none */
+    int code;                 /* 0, or why the fill failed */
+    int refs[4];              /* reference markers (body indices), -1 when unused */
+    double sigma, corr_rate, seam_jump, residual; /* NAN when the method has none */
+    double compute_ms;        /* the fill itself (worker time for jobs); NAN before */
+    double queue_ms;          /* waiting for a worker; NAN before */
+    double delay_ms;          /* close -> corrected values out (frames or PATCH); NAN before */
+    bool patched;             /* some of it went out as PATCH */
+    char why[160];
+} tf_span_fill;
+
 /* One ended span, for the control "spans" command: which body (of which generation of the
- * definitions) and the span as it became final. */
+ * definitions), the span as it stands and what the fill made of it. */
 typedef struct tf_span_record {
     uint32_t body;
     uint32_t generation;
     tf_span span;
+    tf_span_fill fill;
 } tf_span_record;
 #define TF_SPAN_HISTORY 256
 
@@ -100,6 +118,7 @@ typedef struct tf_daemon {
     tf_frame *out;            /* scratch for the outgoing frame (tags added) */
     tf_dcounters counters;
     double upstream_rate_hz;  /* the upstream's GetContextFrameRate answer; 0 = unknown */
+    uint64_t seq;             /* the ring seq the next accepted frame gets (every body's) */
     /* the last TF_SPAN_HISTORY ended spans, oldest overwritten first (daemon.c) */
     tf_span_record span_hist[TF_SPAN_HISTORY];
     uint64_t spans_ended;     /* spans ever recorded; the newest is at (spans_ended - 1) % N */
@@ -108,6 +127,7 @@ typedef struct tf_daemon {
     tf_downstream *down;
     tf_relay *relay;
     tf_control *ctl;
+    tf_filler *filler;
     /* signals and the watchdog */
     uv_signal_t sig_hup, sig_term, sig_int;
     uv_timer_t watchdog;
@@ -156,6 +176,10 @@ int tf_daemon_make_me(uint8_t out[TF_ME_SIZE]);
  * REQUEST_BODYDEFS before anything arrived, so every request gets one reply of its type. */
 int tf_daemon_make_empties(tf_msgbuf **ret_frame, tf_msgbuf **ret_defs);
 
+/* The history record of ended span number `index` (0-based, in order of ending), or NULL
+ * when TF_SPAN_HISTORY newer ones have overwritten it. */
+tf_span_record *tf_daemon_span_record(tf_daemon *d, uint64_t index);
+
 /* ---- status (control socket) ---- */
 /* The whole status object {"v":1, "server":..., "upstream":..., ...} or one section. */
 cJSON *tf_daemon_status_json(tf_daemon *d, const char *section);
@@ -176,6 +200,8 @@ int tf_downstream_start(tf_downstream *s); /* binds cfg.downstream.listen */
 const struct sockaddr *tf_downstream_addr(const tf_downstream *s);
 /* Writes one encoded frame to every client of channel (0 live, 1 corrected). */
 void tf_downstream_broadcast(tf_downstream *s, uint32_t channel, tf_msgbuf *frame);
+/* Writes one PATCH payload to every corrected-channel client. */
+void tf_downstream_patch(tf_downstream *s, tf_msgbuf *patch);
 /* New definitions: DEFS_CHANGED to every client. */
 void tf_downstream_defs_changed(tf_downstream *s);
 void tf_downstream_close(tf_downstream *s, void (*done)(tf_daemon *d));
@@ -195,6 +221,36 @@ int tf_control_new(tf_daemon *d, tf_control **ret);
 int tf_control_start(tf_control *c); /* binds the socket path, mode 0660 */
 const char *tf_control_path(const tf_control *c);
 void tf_control_close(tf_control *c, void (*done)(tf_daemon *d));
+
+/* fill.c: the corrected channel. Spans that close go to the filler; short ones get a spline
+ * at once, long ones a fill job on the libuv thread pool once their context has arrived;
+ * each frame is held for the corrected channel until every span over it is final or it
+ * is fill.latency_budget_s old (core/tf_release.h); late fills go out as PATCH. */
+int tf_filler_new(tf_daemon *d, tf_filler **ret); /* loads the solo takes of d->cfg */
+/* A span ended (drained from body b's detector and recorded as history entry `hist`):
+ * a CLOSED one becomes the filler's until it is final. */
+void tf_filler_on_span(tf_filler *f, uint32_t body, const tf_span *s, uint64_t hist,
+                       uint64_t now_ns);
+/* Frame `seq` went out on the live channel as `buf` (NULL when it could not be encoded):
+ * hold it for the corrected channel, start the fills its row makes ready, release what
+ * is due. */
+void tf_filler_on_frame(tf_filler *f, uint64_t seq, tf_msgbuf *buf, uint64_t now_ns);
+/* The definitions are about to change: every held frame goes out, spans of the old ones
+ * are released, jobs in flight will be discarded. */
+void tf_filler_reset(tf_filler *f, uint64_t now_ns);
+/* New definitions are in place: map the solo takes onto their bodies. */
+void tf_filler_on_defs(tf_filler *f);
+/* The upstream stopped delivering (disconnected or stalled): spans waiting for context
+ * are filled from the rows there are, as at the end of a take file. */
+void tf_filler_on_upstream_idle(tf_filler *f, uint64_t now_ns);
+/* A reload: the solo takes are read again; budget, method and limits apply from now on. */
+void tf_filler_reconfigure(tf_filler *f);
+/* Held frames go out, queued jobs are cancelled, running ones are waited for. */
+void tf_filler_close(tf_filler *f, void (*done)(tf_daemon *d));
+/* The status "fill" section. */
+cJSON *tf_filler_status(tf_filler *f, uint64_t now_ns);
+/* Adds the fill fields of a history record to a "spans" entry. */
+void tf_filler_span_json(tf_daemon *d, const tf_span_record *r, cJSON *e);
 
 /* notify.c: sd_notify without libsystemd (no-ops when $NOTIFY_SOCKET is unset). */
 int tf_notify(const char *state);  /* "READY=1", "STATUS=...", "WATCHDOG=1", "STOPPING=1" */

@@ -41,7 +41,7 @@ typedef struct ds_client {
     char addr[64];
     uint64_t connected_ns;
     uint64_t last_tx_ns;   /* when the last message was queued, for heartbeats */
-    uint64_t frames_sent, frames_dropped;
+    uint64_t frames_sent, frames_dropped, patches_sent;
     uint32_t channel, flags;
     uint32_t defs_gen;     /* generation of the definitions it was last sent */
     bool counted;          /* holds one of max_clients (refused clients do not) */
@@ -610,12 +610,17 @@ const struct sockaddr *tf_downstream_addr(const tf_downstream *s) {
     return s && s->listening ? (const struct sockaddr *)&s->bound : NULL;
 }
 
-void tf_downstream_broadcast(tf_downstream *s, uint32_t channel, tf_msgbuf *frame) {
-    if (!s || s->closing || !frame || channel >= DS_CHANNELS)
+/* One message to every subscribed client of a channel; frames also become the channel's
+ * newest (REQUEST_FRAME answers). */
+static void fanout(tf_downstream *s, uint32_t channel, uint16_t type, tf_msgbuf *msg) {
+    if (!s || s->closing || !msg || channel >= DS_CHANNELS)
         return;
     tf_daemon *d = s->d;
-    tf_msgbuf_unref(s->newest[channel]);
-    s->newest[channel] = tf_msgbuf_ref(frame);
+    bool frame = type == TF_PKT_FRAME_OF_DATA;
+    if (frame) {
+        tf_msgbuf_unref(s->newest[channel]);
+        s->newest[channel] = tf_msgbuf_ref(msg);
+    }
     uint64_t now = uv_hrtime();
     uint64_t limit = queue_limit(s);
     for (ds_client *c = s->clients, *next; c; c = next) {
@@ -626,17 +631,31 @@ void tf_downstream_broadcast(tf_downstream *s, uint32_t channel, tf_msgbuf *fram
         if (c->hello && (!c->defs_sent || c->defs_gen != d->generation))
             client_sync_defs(c, now);
         if (latest_only(c) && client_queue(c) >= limit) {
-            /* A viewer wants the newest frame, not every frame: skip until it catches up. */
-            c->frames_dropped++;
-            d->counters.client_frames_dropped_latest++;
+            /* A viewer wants the newest frame, not every frame (nor late corrections):
+             * skip until it catches up. */
+            if (frame) {
+                c->frames_dropped++;
+                d->counters.client_frames_dropped_latest++;
+            }
             continue;
         }
-        if (client_send(c, TF_PKT_FRAME_OF_DATA, frame, now) < 0)
+        if (client_send(c, type, msg, now) < 0)
             continue; /* net.c has closed it */
-        c->frames_sent++;
+        if (frame)
+            c->frames_sent++;
+        else
+            c->patches_sent++;
         if (!latest_only(c) && client_queue(c) > limit)
             drop_slow(c, now);
     }
+}
+
+void tf_downstream_broadcast(tf_downstream *s, uint32_t channel, tf_msgbuf *frame) {
+    fanout(s, channel, TF_PKT_FRAME_OF_DATA, frame);
+}
+
+void tf_downstream_patch(tf_downstream *s, tf_msgbuf *patch) {
+    fanout(s, 1, TF_PKT_PATCH, patch);
 }
 
 void tf_downstream_defs_changed(tf_downstream *s) {
@@ -702,6 +721,7 @@ cJSON *tf_downstream_status(tf_downstream *s, uint64_t now_ns) {
         cJSON_AddBoolToObject(e, "latest_only", latest_only(c));
         cJSON_AddNumberToObject(e, "frames_sent", (double)c->frames_sent);
         cJSON_AddNumberToObject(e, "frames_dropped", (double)c->frames_dropped);
+        cJSON_AddNumberToObject(e, "patches_sent", (double)c->patches_sent);
         cJSON_AddNumberToObject(e, "queued_bytes", (double)client_pending(c));
         cJSON_AddNumberToObject(e, "connected_s",
                                 now_ns > c->connected_ns ? (double)(now_ns - c->connected_ns) / 1e9

@@ -152,6 +152,7 @@ static void up_done(tf_daemon *d) { d->up = NULL; }
 static void down_done(tf_daemon *d) { d->down = NULL; }
 static void relay_done(tf_daemon *d) { d->relay = NULL; }
 static void ctl_done(tf_daemon *d) { d->ctl = NULL; }
+static void filler_done(tf_daemon *d) { d->filler = NULL; }
 
 static void close_if_open(uv_handle_t *h) {
     if (!uv_is_closing(h))
@@ -171,6 +172,9 @@ static void stop_all(tf_daemon *d) {
     }
     if (d->up)
         tf_upstream_close(d->up, up_done);
+    /* Before downstream and the relay: its held frames go out to them first. */
+    if (d->filler)
+        tf_filler_close(d->filler, filler_done);
     if (d->relay)
         tf_relay_close(d->relay, relay_done);
     if (d->ctl)
@@ -322,6 +326,7 @@ int main(int argc, char **argv) {
     signal(SIGPIPE, SIG_IGN);
 
     if ((r = tf_upstream_new(d, &d->up)) < 0 || (r = tf_downstream_new(d, &d->down)) < 0 ||
+        (r = tf_filler_new(d, &d->filler)) < 0 ||
         (d->cfg.relay.enabled && (r = tf_relay_new(d, &d->relay)) < 0) ||
         (r = tf_control_new(d, &d->ctl)) < 0) {
         tf_log(&d->log, TF_LOG_ERROR, TF_LG_MAIN, "setting up: %s", err_text(r));

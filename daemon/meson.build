@@ -6,7 +6,7 @@ net_dep = declare_dependency(link_with : net_lib, include_directories : include_
 
 takefilld_exe = executable('takefilld',
   'main.c', 'daemon.c', 'upstream.c', 'downstream.c', 'relay.c', 'control.c', 'notify.c',
-  'dlog.c',
+  'dlog.c', 'fill.c',
   include_directories : version_inc,
   dependencies : [core_dep, net_dep, config_dep, cjson_dep, m_dep],
   install : true, install_dir : get_option('sbindir'))

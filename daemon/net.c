@@ -109,6 +109,11 @@ int tf_conn_init(uv_loop_t *loop, tf_conn *c, uint32_t max_payload) {
     c->tcp.data = c;
     c->linger.data = c;
     c->open_handles = 2;
+    /* Every TKFL message is small and must leave at once (a frame at 120 Hz, a handshake
+     * reply): Nagle would hold one back while the previous is unacknowledged, and the
+     * receiver's delayed ACK can then cost tens of milliseconds. libuv keeps the flag and
+     * applies it when the socket is created by connect or accept. */
+    uv_tcp_nodelay(&c->tcp, 1);
     tf_tkfl_dec_init(&c->dec, max_payload);
     return 0;
 }
@@ -138,7 +143,7 @@ static void conn_read(uv_stream_t *s, ssize_t nread, const uv_buf_t *buf) {
     const uint8_t *p = (const uint8_t *)buf->base;
     size_t left = (size_t)nread;
     /* The message callback may shut the connection down; stop feeding at once then. */
-    while (left > 0 && c->reading) {
+    while (left > 0 && c->reading && !c->shutting) {
         size_t used = 0;
         tf_tkfl_msg msg;
         tf_decode_err err = {0, 0};
@@ -233,8 +238,25 @@ int tf_conn_send_error(tf_conn *c, int32_t code, const char *fmt, ...) {
     return tf_conn_send_bytes(c, TF_PKT_ERROR, buf, (size_t)n);
 }
 
+/* A lingering close. Closing a socket whose peer has sent bytes we never read makes the
+ * kernel reset the connection and throw away whatever of ours it has not sent yet, so
+ * after our FIN the peer's bytes are read and dropped until its EOF (or the linger timer):
+ * only then is every frame we wrote sure to have been delivered. */
+static void conn_drain(uv_stream_t *s, ssize_t nread, const uv_buf_t *buf) {
+    tf_conn *c = s->data;
+    if (nread >= 0)
+        return;
+    conn_stop_reading(c);
+    c->peer_eof = true;
+    if (c->shut_done)
+        tf_conn_close(c);
+}
+
 static void conn_shutdown_done(uv_shutdown_t *req, int status) {
-    tf_conn_close(req->handle->data);
+    tf_conn *c = req->handle->data;
+    c->shut_done = true;
+    if (status < 0 || c->peer_eof || !c->reading)
+        tf_conn_close(c);
 }
 
 static void conn_linger_expired(uv_timer_t *t) { tf_conn_close(t->data); }
@@ -244,8 +266,10 @@ void tf_conn_shutdown(tf_conn *c, uint64_t linger_ms) {
         return;
     conn_stop_reading(c);
     c->shutting = true;
-    /* uv_shutdown waits for every queued write; the timer bounds that wait for a peer that
-     * has stopped reading. */
+    if (uv_read_start((uv_stream_t *)&c->tcp, conn_alloc, conn_drain) == 0)
+        c->reading = true;
+    /* uv_shutdown waits for every queued write; the timer bounds that wait, and the wait
+     * for the peer's EOF after it, for a peer that has stopped reading. */
     if (uv_shutdown(&c->shutdown_req, (uv_stream_t *)&c->tcp, conn_shutdown_done) < 0) {
         tf_conn_close(c);
         return;

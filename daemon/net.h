@@ -56,6 +56,7 @@ struct tf_conn {
     uint32_t tx_seq;       /* sequence number of the next message sent */
     uint64_t msgs_in, msgs_out;
     bool reading, shutting, closing;
+    bool shut_done, peer_eof; /* tf_conn_shutdown: our side flushed; the peer's EOF seen */
     int open_handles;
     tf_conn_msg_cb on_msg;
     tf_conn_end_cb on_end;

@@ -24,7 +24,8 @@
     X(TF_E_RANGE, -1016, "value out of range")                                       \
     X(TF_E_NOSPACE, -1017, "output buffer too small")                                \
     X(TF_E_ARG, -1018, "invalid argument")                                           \
-    X(TF_E_NOTFOUND, -1019, "not found")
+    X(TF_E_NOTFOUND, -1019, "not found")                                             \
+    X(TF_E_FULL, -1020, "queue full")
 
 enum tf_error {
 #define TF_ERROR_ENUM(name, value, text) name = value,

@@ -16,6 +16,7 @@
 static const char usage[] =
     "usage: takefill fill TAKE [--solo SOLO] --out FILE [--method NAME] [--markers LIST]\n"
     "                     [--max-gap SECONDS] [--report FILE.json]\n"
+    "                     [--live [--k K] [--context-max SECONDS] [--short-max FRAMES]]\n"
     "\n"
     "Fills every interior gap (a missing run with a visible row on each side) of the markers\n"
     "of TAKE and writes the take, with the filled values, to FILE (.trc or .c3d). Each gap is\n"
@@ -29,6 +30,14 @@ static const char usage[] =
     "  --markers LIST    comma-separated marker names (\"Marker\" or \"Body:Marker\"); default\n"
     "                    every marker\n"
     "  --max-gap SECONDS leave gaps longer than this unfilled (reported as skipped)\n"
+    "  --live            fill as takefilld does: each method sees only the window of K gap\n"
+    "                    lengths each side (at most --context-max seconds), and gaps of at\n"
+    "                    most --short-max frames get a spline; the result equals the\n"
+    "                    daemon's corrected channel for a recording of its live channel\n"
+    "  --k K             context each side in gap lengths (default 2, fill.k)\n"
+    "  --context-max S   cap on the context each side, seconds; 0 = none (default 2,\n"
+    "                    fill.context_max_s)\n"
+    "  --short-max N     spline for gaps of at most N frames (default 12, fill.short_max)\n"
     "  --report FILE     a JSON report: per gap the marker, rows t1..t2 (0-based), frames,\n"
     "                    seconds, status, the method that produced the fill, its figures\n"
     "                    (refs, sigma, axis, tier, delta_t, corr_rate, seam_jump, residual,\n"
@@ -240,10 +249,17 @@ static int run(int argc, char **argv) {
                                          {"markers", required_argument, NULL, 'k'},
                                          {"max-gap", required_argument, NULL, 'g'},
                                          {"report", required_argument, NULL, 'r'},
+                                         {"live", no_argument, NULL, 'L'},
+                                         {"k", required_argument, NULL, 'K'},
+                                         {"context-max", required_argument, NULL, 'C'},
+                                         {"short-max", required_argument, NULL, 'S'},
                                          {0}};
     const char *solo_path = NULL, *out_path = NULL, *method_name = "auto", *markers = NULL,
                *report_path = NULL;
     double max_gap = INFINITY;
+    /* The daemon's defaults (config/takefill.example.json). */
+    bool live = false;
+    double ctx_k = 2.0, context_max = 2.0, short_max = 12;
     int c;
     optind = 1;
     while ((c = getopt_long(argc, argv, "", opts, NULL)) != -1) {
@@ -260,6 +276,21 @@ static int run(int argc, char **argv) {
                 return TF_EXIT_USAGE;
             }
             break;
+        case 'L': live = true; break;
+        case 'K':
+        case 'C':
+        case 'S': {
+            double lo = 0, hi = c == 'K' ? 10 : c == 'C' ? 60 : 1000;
+            double *dst = c == 'K' ? &ctx_k : c == 'C' ? &context_max : &short_max;
+            const char *name = c == 'K' ? "--k" : c == 'C' ? "--context-max" : "--short-max";
+            if (tf_cli_parse_double(optarg, lo, hi, dst) < 0 ||
+                (c == 'S' && *dst != floor(*dst))) {
+                tf_cli_error("fill", "%s takes a number from %g to %g%s, not '%s'", name, lo, hi,
+                             c == 'S' ? " (whole frames)" : "", optarg);
+                return TF_EXIT_USAGE;
+            }
+            break;
+        }
         default: fputs(usage, stderr); return TF_EXIT_USAGE;
         }
     }
@@ -333,7 +364,10 @@ static int run(int argc, char **argv) {
     if (!buf)
         goto nomem;
     tf_fill_params p;
-    tf_fill_params_default(&p);
+    if (live)
+        tf_fill_params_live(&p, ctx_k, context_max, a.rate_hz);
+    else
+        tf_fill_params_default(&p);
     bool tty = isatty(STDERR_FILENO);
     uint32_t filled = 0, failed = 0, skipped = 0;
     for (size_t i = 0; i < n_gaps; i++) {
@@ -356,8 +390,10 @@ static int run(int argc, char **argv) {
             job.b = &b;
             job.b_map = maps + (size_t)tf_take_body_of(&a, g->marker) * a.n_markers;
         }
+        tf_fill_method use = live ? tf_fill_live_method(method, frames, (uint32_t)short_max)
+                                  : method;
         double t0 = now_ms();
-        g->code = tf_fill(method, &job, buf, &g->rep);
+        g->code = tf_fill(use, &job, buf, &g->rep);
         g->ms = now_ms() - t0;
         if (g->code < 0) {
             g->status = 1;

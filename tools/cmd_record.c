@@ -397,10 +397,6 @@ static void on_msg(tf_conn *conn, const tf_tkfl_msg *m) {
             return;
         }
         rc->state = ST_STREAMING;
-        uint8_t buf[64];
-        long k = tf_subscribe_encode(rc->o.channel, 0, buf, sizeof(buf));
-        if (k > 0)
-            send_or_stop(rc, TF_PKT_SUBSCRIBE, buf, (size_t)k);
         static const char req[] = "GetContextFrameRate";
         rc->rate_pending = true;
         send_or_stop(rc, TF_PKT_GENERAL_REQUEST, req, sizeof(req));
@@ -523,6 +519,13 @@ static void on_connect(uv_connect_t *req, int status) {
         return;
     }
     send_or_stop(rc, TF_PKT_HELLO_WORLD, buf, sizeof(buf));
+    /* Subscribed from the start: a server that gets its definitions after we connected
+     * (a daemon waiting for its upstream) sends BODYDEFS and the first frame back to back,
+     * and a SUBSCRIBE sent on BODYDEFS would miss that frame. */
+    uint8_t sub[64];
+    long k = tf_subscribe_encode(rc->o.channel, 0, sub, sizeof(sub));
+    if (k > 0)
+        send_or_stop(rc, TF_PKT_SUBSCRIBE, sub, (size_t)k);
 }
 
 static void start_connect(recorder *rc) {

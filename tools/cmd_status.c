@@ -28,17 +28,21 @@ static const char status_usage[] =
     "Asks takefilld over its control socket (one JSON request per line, one JSON reply per\n"
     "line) and prints a summary: the server's version and uptime; the upstream's mode,\n"
     "address, state, rate, last frame age, reconnects and decode errors; the ring of each\n"
-    "body; open and closed spans with their length histogram; the clients; and every\n"
-    "counter that is not zero, with what it counts.\n"
+    "body; open and closed spans with their length histogram; the fill (method, jobs, what\n"
+    "filled the gaps, compute time, delay from a gap's close to its corrected release, the\n"
+    "solo take of each body and why it is off when it is); the clients; and every counter\n"
+    "that is not zero, with what it counts.\n"
     "\n"
     "options:\n"
     "  --socket PATH    the control socket (default $RUNTIME_DIRECTORY/takefilld.sock when\n"
     "                   RUNTIME_DIRECTORY is set, else /run/takefill/takefilld.sock)\n"
     "  --json           print the daemon's reply as it came: one JSON object per line\n"
     "  --watch          refresh once a second until interrupted (the screen is redrawn on a\n"
-    "                   terminal; otherwise one line a second), and print spans as they close\n"
-    "  --section NAME   only that section: server, upstream, ring, spans, clients, config,\n"
-    "                   counters\n"
+    "                   terminal; otherwise one line a second), and print each span once it is\n"
+    "                   final: filled (by which method, how long after it closed) or\n"
+    "                   released unfilled (why)\n"
+    "  --section NAME   only that section: server, upstream, ring, spans, fill, clients,\n"
+    "                   config, counters\n"
     "\n"
     "Exit status: 0; 1 when no daemon answers at the socket or it refuses the request;\n"
     "2 on bad usage.\n";
@@ -531,6 +535,47 @@ static void sum_spans(FILE *out, const cJSON *s) {
         fputc('\n', out);
 }
 
+/* The counts of an object of numbers, "a 3, b 1", skipping zeros; "" when none. */
+static void fmt_counts(const cJSON *o, char *out, size_t cap) {
+    out[0] = '\0';
+    size_t used = 0;
+    for (const cJSON *k = cJSON_IsObject(o) ? o->child : NULL; k && used < cap; k = k->next) {
+        if (!cJSON_IsNumber(k) || k->valuedouble == 0)
+            continue;
+        int n = snprintf(out + used, cap - used, "%s%s %.0f", used ? ", " : "", k->string,
+                         k->valuedouble);
+        if (n < 0)
+            break;
+        used += (size_t)n;
+    }
+}
+
+static void sum_fill(FILE *out, const cJSON *f) {
+    if (absent(out, "fill", f))
+        return;
+    const cJSON *j = get(f, "jobs");
+    char by[200], rel[200];
+    fmt_counts(get(f, "filled_by"), by, sizeof(by));
+    fmt_counts(get(f, "released"), rel, sizeof(rel));
+    fprintf(out, "fill      method %s  short gaps (<= %s frames) by spline  budget %s s\n",
+            V(f, "method"), V(f, "short_max"), V(f, "latency_budget_s"));
+    fprintf(out, COL "jobs running %s queued %s (max %s), done %s, failed %s, overflow %s\n",
+            V(j, "running"), V(j, "queued"), V(j, "max"), V(j, "done"), V(j, "failed"),
+            V(j, "overflow"));
+    fprintf(out, COL "filled: %s  compute mean %s max %s ms  close to release mean %s max %s ms\n",
+            by[0] ? by : "none yet", V(get(f, "compute_ms"), "mean"), V(get(f, "compute_ms"), "max"),
+            V(get(f, "delay_ms"), "mean"), V(get(f, "delay_ms"), "max"));
+    fprintf(out, COL "corrected channel: %s held, released %s, %s PATCH\n", V(f, "held_frames"),
+            rel[0] ? rel : "none yet", V(f, "patches_sent"));
+    const cJSON *bodies = get(f, "bodies");
+    for (const cJSON *b = cJSON_IsArray(bodies) ? bodies->child : NULL; b; b = b->next)
+        fprintf(out, COL "%s: %s (%s)\n", V(b, "body"), V(b, "state"), V(b, "reason"));
+    const cJSON *un = get(f, "solo_unmatched");
+    for (const cJSON *u = cJSON_IsArray(un) ? un->child : NULL; u; u = u->next)
+        if (cJSON_IsString(u))
+            fprintf(out, COL "solo take for body %s: no such body in the stream\n", u->valuestring);
+}
+
 static void sum_relay(FILE *out, const cJSON *r) {
     if (absent(out, "relay", r))
         return;
@@ -600,7 +645,8 @@ static const struct {
     void (*sum)(FILE *out, const cJSON *sec);
 } summaries[] = {
     {"server", sum_server}, {"upstream", sum_upstream}, {"ring", sum_ring},
-    {"spans", sum_spans},   {"relay", sum_relay},       {"clients", sum_clients},
+    {"spans", sum_spans},   {"fill", sum_fill},         {"relay", sum_relay},
+    {"clients", sum_clients},
     {"counters", sum_counters},
 };
 #define N_SUMMARIES (sizeof(summaries) / sizeof(summaries[0]))
@@ -641,45 +687,57 @@ static void print_status(FILE *out, const cJSON *reply, const char *only) {
 /* ---- --watch ---- */
 
 typedef struct watch_state {
-    double ended; /* the daemon's count of ended spans at the last look */
-    bool primed;  /* the first look only records what is there */
+    double printed; /* history entries before this index (in order of ending) are printed */
+    bool primed;    /* the first look only records what is there */
     char recent[WATCH_SPANS][256];
     size_t n_recent, next_recent;
 } watch_state;
 
-/* "span closed: Body1 RSHO iFrames 120..180 (61 frames) closed". */
+/* "span filled: Body1 RSHO iFrames 120..180 (61 frames) by solo, out 850 ms after it
+ * closed" or "span released unfilled: ... no_solo". */
 static void fmt_span(const cJSON *sp, char *out, size_t cap) {
-    const cJSON *reason = get(sp, "reason");
-    bool has_reason = cJSON_IsString(reason) && strcmp(reason->valuestring, "none") != 0;
     const cJSON *len = get(sp, "length");
-    snprintf(out, cap, "span closed: %s %s iFrames %s..%s (%s frame%s) %s%s%s",
-             V(sp, "body"), V(sp, "marker"), V(sp, "iframe1"), V(sp, "iframe2"),
-             V(sp, "length"), cJSON_IsNumber(len) && len->valuedouble == 1 ? "" : "s",
-             V(sp, "state"), has_reason ? " " : "",
-             has_reason ? reason->valuestring : "");
+    const cJSON *state = get(sp, "state");
+    bool filled = cJSON_IsString(state) && strcmp(state->valuestring, "filled") == 0;
+    const cJSON *patched = get(sp, "patched");
+    char tail[120];
+    if (filled)
+        snprintf(tail, sizeof(tail), "by %s, out %s ms after it closed%s", V(sp, "method"),
+                 V(sp, "delay_ms"), cJSON_IsTrue(patched) ? " (PATCH)" : "");
+    else
+        snprintf(tail, sizeof(tail), "%s", V(sp, "reason"));
+    snprintf(out, cap, "span %s: %s %s iFrames %s..%s (%s frame%s) %s",
+             filled ? "filled" : "released unfilled", V(sp, "body"), V(sp, "marker"),
+             V(sp, "iframe1"), V(sp, "iframe2"), V(sp, "length"),
+             cJSON_IsNumber(len) && len->valuedouble == 1 ? "" : "s", tail);
 }
 
 /* The reply of the "spans" command counts the spans that ended ("ended") and lists the
- * last of them in the order they ended ("history"); the ones that ended since the last
- * look are the tail of that list. (Span ids cannot tell: they count per body in the order
- * spans opened, and a long span ends after shorter ones that opened later.) */
+ * last of them in the order they ended ("history"), entry i being number ended - n + i.
+ * A span is printed once it is final (filled or released), in that order; one still being
+ * filled holds back the ones after it for a moment. */
 static void scan_spans(watch_state *w, const cJSON *spans, FILE *out, bool tty) {
     const cJSON *hist = get(spans, "history");
     const cJSON *ended = get(spans, "ended");
     if (!cJSON_IsArray(hist) || !cJSON_IsNumber(ended))
         return;
-    double n_new = ended->valuedouble - w->ended;
-    bool first = !w->primed;
-    w->ended = ended->valuedouble;
-    w->primed = true;
-    if (first || n_new <= 0)
+    if (!w->primed) {
+        w->primed = true;
+        w->printed = ended->valuedouble;
         return;
+    }
     int n = cJSON_GetArraySize(hist);
-    int skip = n_new >= n ? 0 : n - (int)n_new;
-    const cJSON *sp = hist->child;
-    for (int i = 0; sp && i < skip; i++)
-        sp = sp->next;
-    for (; sp; sp = sp->next) {
+    double first = ended->valuedouble - n;
+    if (w->printed < first)
+        w->printed = first; /* more ended than the history holds: those are gone */
+    int i = 0;
+    for (const cJSON *sp = hist->child; sp; sp = sp->next, i++) {
+        if (first + i < w->printed)
+            continue;
+        const cJSON *state = get(sp, "state");
+        if (!cJSON_IsString(state) || strcmp(state->valuestring, "closed") == 0)
+            break;
+        w->printed = first + i + 1;
         char line[256];
         fmt_span(sp, line, sizeof(line));
         if (!tty) {
@@ -742,7 +800,7 @@ static int watch(ctl_conn *c, const status_opts *o, const char *req) {
             if (request(c, "{\"cmd\":\"spans\"}\n", &spans, &raw) == 0)
                 scan_spans(w, get(spans, "spans"), stdout, tty);
             if (tty && w->n_recent) {
-                printf("\nspans closed since the watch began (newest last)\n");
+                printf("\nspans final since the watch began (newest last)\n");
                 size_t first = (w->next_recent + WATCH_SPANS - w->n_recent) % WATCH_SPANS;
                 for (size_t i = 0; i < w->n_recent; i++)
                     printf("  %s\n", w->recent[(first + i) % WATCH_SPANS]);

@@ -8,6 +8,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "fuzz_input.h"
 #include "tf_error.h"
 #include "tf_ring.h"
 #include "tf_spans.h"
@@ -33,24 +34,6 @@ typedef struct model {
     uint64_t drained_samples;
     uint64_t gaps, skipped, repeats, backward;
 } model;
-
-typedef struct input {
-    const uint8_t *p;
-    size_t left;
-} input;
-
-static uint8_t next_byte(input *in) {
-    if (in->left == 0)
-        return 0;
-    in->left--;
-    return *in->p++;
-}
-
-#define CHECK(cond)      \
-    do {                 \
-        if (!(cond))     \
-            abort();     \
-    } while (0)
 
 /* Visible: a value from the row and marker; missing: a NaN carrying them as payload. */
 static float value_of(uint64_t seq, uint32_t m, int c) {

@@ -7,6 +7,7 @@ fuzz_targets = {
   'trc' : core_dep,
   'c3d' : core_dep,
   'spans' : core_dep,
+  'release' : core_dep,
   'config' : config_dep,
 }
 foreach name, dep : fuzz_targets

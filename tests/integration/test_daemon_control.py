@@ -11,7 +11,6 @@ import json
 import os
 import re
 import select
-import shutil
 import signal
 import socket
 import stat
@@ -19,7 +18,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import traceback
 
 sys.dont_write_bytecode = True  # no __pycache__ in the source tree
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -50,6 +48,8 @@ SECTION_KEYS = {
                  "reconnects", "decode_errors", "iframe_gaps"],
     "ring": ["seconds", "rate_hz", "bodies"],
     "spans": ["open", "closed", "histogram"],
+    "fill": ["method", "jobs", "held_frames", "released", "patches_sent", "filled_by",
+             "compute_ms", "delay_ms", "bodies"],
     "clients": ["listen", "connected", "clients"],
     "relay": [],  # {"state": "disabled"} unless the relay is on
     "config": ["upstream", "downstream", "relay", "control", "ring", "limits", "fill", "log",
@@ -60,8 +60,7 @@ RING_BODY_KEYS = ["body", "markers", "capacity", "count"]
 CLIENT_KEYS = ["address", "channel", "frames_sent", "queued_bytes"]
 
 
-class Skip(Exception):
-    pass
+Skip = proc.Skip
 
 
 def counter_names() -> list[str]:
@@ -272,7 +271,7 @@ def case_sections_and_commands():
         assert r["ok"] and sec in r and r.get("id") == sec, f"section {sec}: {r}"
         others = set(r) - {"v", "ok", "cmd", "id", sec}
         assert not others, f"section {sec} reply also has {others}"
-    for cmd in ("spans", "clients", "config"):
+    for cmd in ("spans", "fill", "clients", "config"):
         r = c.ask({"cmd": cmd})
         assert r["ok"] and cmd in r, f"{cmd}: {r}"
     r = c.ask({"cmd": "reload"})
@@ -524,8 +523,8 @@ def case_status_no_daemon():
 def case_status_watch():
     _, path = start_stack("watch")
     wait_streaming(path)
-    # Not a terminal: one line a second, and a line for each span that closes (the looping
-    # take closes spans every second).
+    # Not a terminal: one line a second, and a line for each span once it is final (the
+    # looping take closes spans every second; short ones are splined at once).
     p = subprocess.Popen([TAKEFILL, "status", "--socket", path, "--watch"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
     PROCS.append(p)
@@ -540,9 +539,10 @@ def case_status_watch():
             buf += chunk
             text = buf.decode("utf-8", "replace")
             ticks = len(re.findall(r"^\d\d:\d\d:\d\d upstream ", text, re.M))
-            spans = len(re.findall(r"^span closed:", text, re.M))
+            spans = len(re.findall(r"^span (filled|released unfilled): .* iFrames \d+\.\.\d+ ",
+                                   text, re.M))
     assert ticks >= 2, f"watch printed {ticks} refresh lines:\n{buf.decode()}"
-    assert spans >= 1, f"watch printed no closed span:\n{buf.decode()}"
+    assert spans >= 1, f"watch printed no final span:\n{buf.decode()}"
     p.kill()
     p.wait()
 
@@ -566,43 +566,6 @@ CASES = [
 ]
 
 
-def main() -> int:
-    for var, exe in (("TAKEFILL", TAKEFILL), ("TAKEFILLD", TAKEFILLD)):
-        if not exe or not os.access(exe, os.X_OK):
-            print(f"FAIL setup: {var}={exe!r} is not an executable")
-            return 1
-    only = set(sys.argv[1:])
-    failed = 0
-    for name, fn in CASES:
-        if only and name not in only:
-            continue
-        t0 = time.monotonic()
-        try:
-            fn()
-            stop_daemons()
-            print(f"ok {name} ({time.monotonic() - t0:.1f} s)")
-        except Skip as e:
-            print(f"ok {name} # SKIP {e}")
-        except Exception as e:  # noqa: BLE001 - every failure is reported, then the next case
-            failed += 1
-            detail = str(e) or type(e).__name__
-            print(f"FAIL {name}: {detail[:2000]}")
-            traceback.print_exc(file=sys.stderr)
-        finally:
-            DAEMONS.clear()
-            kill_all()
-        sys.stdout.flush()
-    if not failed:
-        shutil.rmtree(TMP, ignore_errors=True)
-    else:
-        print(f"(files of the failed run kept in {TMP})")
-    return 1 if failed else 0
-
-
 if __name__ == "__main__":
-    # A timeout kill from meson must still reach the finally below and kill the children.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
-    try:
-        sys.exit(main())
-    finally:
-        kill_all()
+    # stop_daemons() after a case that passed checks that each daemon stops cleanly on SIGTERM.
+    proc.main(CASES, TMP, lambda: (DAEMONS.clear(), kill_all()), {"TAKEFILL": TAKEFILL, "TAKEFILLD": TAKEFILLD}, after=stop_daemons)

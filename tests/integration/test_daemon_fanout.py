@@ -26,7 +26,6 @@ from __future__ import annotations
 import json
 import os
 import select
-import shutil
 import signal
 import socket
 import struct
@@ -56,7 +55,10 @@ HEARTBEAT_MS = 300
 FRAMES_WANTED = 1500         # phase A runs until every good client has this many frames
 RELAY_GROUP_ADDR = "225.1.1.2"
 
-RESULTS: list[tuple[str, str | None]] = []
+# The cases run in sequence on one daemon and build on each other's state, so they are not
+# proc.run_cases cases (runnable alone, children killed after each); each is reported by
+# proc.run_case, and the names of the failed ones are kept here.
+FAILED: list[str] = []
 
 
 class Fail(Exception):
@@ -64,21 +66,11 @@ class Fail(Exception):
 
 
 def check(name: str, fn) -> bool:
-    """Runs one case and records "ok" or the reason it failed."""
-    t0 = time.monotonic()
-    try:
-        fn()
-    except Exception as e:  # noqa: BLE001 - every failure is reported, then the next case
-        detail = str(e) or type(e).__name__
-        RESULTS.append((name, detail))
-        print(f"FAIL {name}: {detail}")
-        traceback.print_exc(file=sys.stderr)
-        sys.stdout.flush()
-        return False
-    RESULTS.append((name, None))
-    print(f"ok {name} ({time.monotonic() - t0:.1f} s)")
-    sys.stdout.flush()
-    return True
+    """Runs one case and prints "ok" or the reason it failed."""
+    if proc.run_case(name, fn):
+        return True
+    FAILED.append(name)
+    return False
 
 
 def expect(cond: bool, why: str) -> None:
@@ -87,14 +79,7 @@ def expect(cond: bool, why: str) -> None:
 
 
 def wait_for(pred, timeout: float, what: str, step: float = 0.02):
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise Fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(step)
+    return proc.wait_until(pred, timeout, what, step, Fail)
 
 
 # ---------------------------------------------------------------- processes
@@ -851,30 +836,18 @@ def run() -> None:
 
 
 def main() -> int:
-    for name, exe in (("TAKEFILL", TAKEFILL), ("TAKEFILLD", TAKEFILLD)):
-        if not exe or not os.access(exe, os.X_OK):
-            print(f"FAIL setup: {name}={exe!r} is not an executable")
-            return 1
+    if not proc.check_binaries({"TAKEFILL": TAKEFILL, "TAKEFILLD": TAKEFILLD}):
+        return 1
     try:
         run()
-    except Exception as e:  # noqa: BLE001
+    except Exception as e:  # noqa: BLE001 - a failure outside the cases fails the run
         print(f"FAIL run: {e}")
         traceback.print_exc(file=sys.stderr)
-        RESULTS.append(("run", str(e)))
+        FAILED.append("run")
     finally:
         kill_all()
-    failed = [n for n, why in RESULTS if why]
-    if not failed:
-        shutil.rmtree(TMP, ignore_errors=True)
-    else:
-        print(f"(logs of the failed run kept in {TMP})")
-    return 1 if failed else 0
+    return proc.finish(TMP, len(FAILED))
 
 
 if __name__ == "__main__":
-    # A timeout kill from meson must still reach the finally in main and kill the children.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
-    try:
-        sys.exit(main())
-    finally:
-        kill_all()
+    proc.guarded(main, kill_all)

@@ -8,24 +8,20 @@ fails. Every process started is killed at the end of its case, whatever happened
 from __future__ import annotations
 
 import json
-import math
 import os
-import select
-import shutil
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import traceback
 
 sys.dont_write_bytecode = True  # no __pycache__ in the source tree
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import proc  # noqa: E402
 import sdk2wire as w  # noqa: E402
+import takefile as tk  # noqa: E402
 
 TAKEFILL = os.environ.get("TAKEFILL", "")
 TAKEFILLD = os.environ.get("TAKEFILLD", "")
@@ -33,12 +29,7 @@ DATA = os.environ.get("TF_TESTDATA", os.path.join(os.path.dirname(__file__), "..
 TMP = tempfile.mkdtemp(prefix="tf-daemon-ingest-")
 
 
-class Skip(Exception):
-    pass
-
-
-def f32(v: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", v))[0]
+Skip = proc.Skip
 
 
 def data(name: str) -> str:
@@ -58,37 +49,16 @@ kill_all = _P.kill_all
 
 
 def spawn(exe: str, args: list[str], name: str, env: dict | None = None) -> subprocess.Popen:
-    full_env = dict(os.environ)
-    # A test must never talk to a real systemd: only the notify case sets this.
-    for key in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID", "RUNTIME_DIRECTORY"):
-        full_env.pop(key, None)
-    if env:
-        full_env.update(env)
-    return _P.spawn([exe] + args, name, full_env)
+    # Only the notify case passes systemd's variables, in env.
+    return _P.spawn([exe] + args, name, proc.clean_env(env))
 
 
 def read_lines(p: subprocess.Popen, n: int, timeout: float = 10.0) -> list[str]:
     return proc.read_lines(p, n, timeout)
 
 
-def wait_exit(p: subprocess.Popen, timeout: float, what: str) -> int:
-    try:
-        return p.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        raise AssertionError(f"{what} did not exit within {timeout} s; "
-                             f"stderr: {stderr_of(p)[-2000:]}")
-
-
-def wait_until(pred, timeout: float, what: str, interval: float = 0.02):
-    """Polls pred() until it returns a true value; that value is returned."""
-    deadline = time.monotonic() + timeout
-    last = None
-    while time.monotonic() < deadline:
-        last = pred()
-        if last:
-            return last
-        time.sleep(interval)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+wait_exit = proc.wait_exit
+wait_until = proc.wait_until
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -113,59 +83,9 @@ def start_replay(args: list[str], name: str = "replay", listen: str = "127.0.0.1
     return p, port, int(s[2].rsplit(":", 1)[1])
 
 
-class Daemon:
-    """A takefilld on a free port with its control socket in TMP."""
-
+class Daemon(proc.Daemon):
     def __init__(self, args: list[str], name: str = "takefilld", env: dict | None = None):
-        self.sock_path = tmp(name + ".sock")
-        self.proc = spawn(TAKEFILLD, args + ["--listen", "127.0.0.1:0", "--control",
-                                             self.sock_path], name, env)
-        lines = read_lines(self.proc, 2)
-        a = lines[0].split()
-        assert a[:2] == ["listening", "tcp"] and len(a) == 3, f"first line {lines[0]!r}"
-        host, port = a[2].rsplit(":", 1)
-        assert host == "127.0.0.1" and int(port) > 0, f"bad address in {lines[0]!r}"
-        self.port = int(port)
-        assert lines[1] == f"control {self.sock_path}", f"second line {lines[1]!r}"
-
-    def ctl(self, req: dict, timeout: float = 5.0) -> dict:
-        """One request on a fresh connection of the control socket; the reply object."""
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        s.settimeout(timeout)
-        try:
-            s.connect(self.sock_path)
-            s.sendall(json.dumps(req).encode() + b"\n")
-            buf = b""
-            while not buf.endswith(b"\n"):
-                chunk = s.recv(1 << 16)
-                if not chunk:
-                    raise AssertionError(f"control socket closed after {buf[:200]!r}")
-                buf += chunk
-        finally:
-            s.close()
-        reply = json.loads(buf)
-        assert reply.get("v") == 1, f"reply without v:1: {buf[:200]!r}"
-        return reply
-
-    def status(self) -> dict:
-        r = self.ctl({"cmd": "status"})
-        assert r.get("ok") is True, f"status refused: {r}"
-        return r
-
-    def counter(self, name: str) -> int:
-        return int(self.status()["counters"][name]["value"])
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self) -> None:
-        """SIGTERM: an orderly stop, exit 0, and nothing from the sanitizers."""
-        self.proc.send_signal(signal.SIGTERM)
-        rc = wait_exit(self.proc, 10, "takefilld after SIGTERM")
-        err = stderr_of(self.proc)
-        assert rc == 0, f"takefilld exit {rc}: {err[-2000:]}"
-        for bad in ("runtime error", "AddressSanitizer", "LeakSanitizer"):
-            assert bad not in err, f"takefilld: {bad}: {err[-3000:]}"
+        super().__init__(_P, TAKEFILLD, args, name, env)
 
 
 def record(port: int, out: str, name: str, extra=()) -> subprocess.Popen:
@@ -195,31 +115,6 @@ def say_hello_tcp(port: int) -> None:
 
 
 # ---------------------------------------------------------------- take reader
-def read_trc(path: str) -> dict:
-    """A TRC as {'labels', 'frames', 'rows': [[xyz|None]]}, values as float32 (the way the
-    C reader stores them)."""
-    with open(path, encoding="latin-1") as f:
-        lines = f.read().replace("\r", "").split("\n")
-    keys = [k.strip() for k in lines[1].split("\t")]
-    vals = [v.strip() for v in lines[2].split("\t")]
-    nm = int(dict(zip(keys, vals))["NumMarkers"])
-    labels = [x.strip() for x in lines[3].split("\t")[2::3]][:nm]
-    frames, rows = [], []
-    for ln in lines[5:]:
-        if not ln.strip():
-            continue
-        fields = ln.split("\t")
-        frames.append(int(fields[0]))
-        v = fields[2:2 + 3 * nm] + [""] * (3 * nm)
-        row = []
-        for i in range(nm):
-            t = [x.strip() for x in v[3 * i:3 * i + 3]]
-            row.append(None if any(x == "" or x.lower() == "nan" for x in t)
-                       else tuple(f32(float(x)) for x in t))
-        rows.append(row)
-    return {"labels": labels, "frames": frames, "rows": rows}
-
-
 def same_rows(got: list, want: list, what: str) -> None:
     assert len(got) == len(want), f"{what}: {len(got)} frames, expected {len(want)}"
     for f, (g, s) in enumerate(zip(got, want)):
@@ -234,9 +129,9 @@ def same_rows(got: list, want: list, what: str) -> None:
 def case_three_recorders():
     """replay -> takefilld -> three recorders and a raw client: every take equals the
     source bit for bit; the raw client sees the daemon's tags on every frame."""
-    src = read_trc(data("Res16bits.trc"))
-    n = len(src["rows"])
-    assert n == 100 and sum(m is None for r in src["rows"] for m in r) == 5
+    src = tk.read_trc(data("Res16bits.trc"))
+    n = len(src.rows)
+    assert n == 100 and sum(m is None for r in src.rows for m in r) == 5
     # Two hellos start the replay: the daemon's, then ours once every client is ready,
     # so no client can miss the first frame.
     rp, rport = start_replay([data("Res16bits.trc"), "--speed", "10", "--wait-clients", "2"])
@@ -254,7 +149,7 @@ def case_three_recorders():
     t, s1, p = rd.read_msg()
     assert t == w.BODYDEFS and s1 == 1, f"second reply {t} seq {s1}"
     bodies = w.unpack_bodydefs(p)
-    assert bodies == [("Res16bits", src["labels"])], f"BODYDEFS {bodies!r:.200}"
+    assert bodies == [("Res16bits", src.names)], f"BODYDEFS {bodies!r:.200}"
     raw.sendall(w.pack_msg(w.SUBSCRIBE, w.pack_subscribe(0), 1))
     wait_until(lambda: clients_streaming(d, 4), 10, "four subscribed clients")
     say_hello_tcp(rport)
@@ -272,17 +167,17 @@ def case_three_recorders():
         assert rc == 0, f"record {i} exit {rc}: {stderr_of(r)}"
         assert recorded_count(r) == n, stderr_of(r)
     for o in outs:
-        got = read_trc(o)
-        assert got["labels"] == src["labels"], f"{o}: labels differ"
-        assert got["frames"] == src["frames"], f"{o}: frame numbers {got['frames'][:5]}..."
-        same_rows(got["rows"], src["rows"], o)
+        got = tk.read_trc(o)
+        assert got.names == src.names, f"{o}: labels differ"
+        assert got.frames == src.frames, f"{o}: frame numbers {got.frames[:5]}..."
+        same_rows(got.rows, src.rows, o)
     # The raw client: consecutive sequence numbers, iFrames 1..100 in order, values equal to
     # the source, and the daemon's own tags (101 times, 102 missing flags, 103 source).
     assert seqs == list(range(len(seqs))), "daemon sequence numbers are not consecutive"
-    assert [f["iframe"] for f in frames] == src["frames"], "raw client iFrames"
+    assert [f["iframe"] for f in frames] == src.frames, "raw client iFrames"
     for i, f in enumerate(frames):
         markers = f["bodies"][0][1]
-        assert markers == src["rows"][i], f"raw frame {i}: values differ"
+        assert markers == src.rows[i], f"raw frame {i}: values differ"
         assert f["source"] == (1, f["iframe"]), f"raw frame {i}: tag 103 {f.get('source')}"
         recv, sent = f["host_ts"]
         assert 0 < recv <= sent, f"raw frame {i}: tag 101 {f['host_ts']}"
@@ -297,11 +192,13 @@ def case_three_recorders():
     ring = st["ring"]["bodies"]
     assert len(ring) == 1 and ring[0]["count"] == n and ring[0]["iframe_gaps"] == 0, \
         f"ring {ring}"
-    # Res16bits has 3 interior gaps (5 samples): the detector closed them all.
+    # Res16bits has 3 interior gaps (5 samples, at most 3 frames): the detector closed them
+    # all and, being short, each got its spline at once (no solo take needed).
     sp = d.ctl({"cmd": "spans"})
     assert sp["ok"] and sp["spans"]["closed"] == 3, f"spans {sp['spans']}"
     hist = sp["spans"]["history"]
-    assert sum(h["length"] for h in hist) == 5 and all(h["reason"] == "no_solo" for h in hist), \
+    assert sum(h["length"] for h in hist) == 5 and \
+        all(h["state"] == "filled" and h["method"] == "spline" for h in hist), \
         f"span history {hist}"
     assert st["upstream"]["frames"] == n and st["upstream"]["iframe_gaps"] == 0, st["upstream"]
     assert wait_exit(rp, 10, "replay") == 0, stderr_of(rp)
@@ -311,8 +208,8 @@ def case_three_recorders():
 def case_reconnect():
     """The replay is killed mid-stream and a new one starts on the same port: the daemon
     reconnects, status shows it, and the recorders keep their connections."""
-    src = read_trc(data("Res16bits.trc"))
-    n = len(src["rows"])
+    src = tk.read_trc(data("Res16bits.trc"))
+    n = len(src.rows)
     cfg = tmp("reconnect.json")
     with open(cfg, "w") as f:
         json.dump({"upstream": {"reconnect_min_ms": 20, "reconnect_max_ms": 200}}, f)
@@ -349,8 +246,8 @@ def case_reconnect():
     for i, r in enumerate(recs):
         assert wait_exit(r, 10, f"record {i}") == 0, stderr_of(r)
         assert recorded_count(r) == first + n, stderr_of(r)
-        got = read_trc(outs[i])
-        same_rows(got["rows"], src["rows"][:first] + src["rows"], outs[i])
+        got = tk.read_trc(outs[i])
+        same_rows(got.rows, src.rows[:first] + src.rows, outs[i])
     d.stop()
 
 
@@ -468,9 +365,9 @@ def case_bad_upstream():
         assert len(cl) == 1 and cl[0]["frames_sent"] == 25, f"clients {cl}"
         r.send_signal(signal.SIGINT)
         assert wait_exit(r, 10, "record") == 0 and recorded_count(r) == 25, stderr_of(r)
-        got = read_trc(out)
-        assert got["frames"] == list(range(1, 26)), f"recorded iFrames {got['frames']}"
-        assert all(row[1] is None and row[0][0] == i + 1 for i, row in enumerate(got["rows"]))
+        got = tk.read_trc(out)
+        assert got.frames == list(range(1, 26)), f"recorded iFrames {got.frames}"
+        assert all(row[1] is None and row[0][0] == i + 1 for i, row in enumerate(got.rows))
         err = stderr_of(d.proc)
         assert "bad TKFL stream" in err and "inside a message" in err, err[-1500:]
         d.stop()
@@ -482,8 +379,8 @@ def case_bad_upstream():
 def case_sdk2():
     """replay --sdk2 -> takefilld in SDK2 mode (HELLO_WORLD, BODYDEFS, the group joined on
     127.0.0.1) -> two recorders: complete and bit for bit."""
-    src = read_trc(data("Res16bits.trc"))
-    n = len(src["rows"])
+    src = tk.read_trc(data("Res16bits.trc"))
+    n = len(src.rows)
     group = "225.1.1.7"
     gport = free_port(socket.SOCK_DGRAM)
     rp, _, rport = start_replay([data("Res16bits.trc"), "--speed", "10", "--wait-clients", "2",
@@ -512,9 +409,9 @@ def case_sdk2():
     for i, r in enumerate(recs):
         rc = wait_exit(r, 20, f"record {i}")
         assert rc == 0 and recorded_count(r) == n, f"record {i}: {rc} {stderr_of(r)}"
-        got = read_trc(outs[i])
-        assert got["labels"] == src["labels"] and got["frames"] == src["frames"], outs[i]
-        same_rows(got["rows"], src["rows"], outs[i])
+        got = tk.read_trc(outs[i])
+        assert got.names == src.names and got.frames == src.frames, outs[i]
+        same_rows(got.rows, src.rows, outs[i])
     st = d.status()
     assert st["upstream"]["frames"] == n and st["upstream"]["iframe_gaps"] == 0, st["upstream"]
     assert st["upstream"]["host_rate_hz"] == 100, st["upstream"]
@@ -712,40 +609,5 @@ CASES = [
 ]
 
 
-def main() -> int:
-    for name, exe in (("TAKEFILL", TAKEFILL), ("TAKEFILLD", TAKEFILLD)):
-        if not exe or not os.access(exe, os.X_OK):
-            print(f"FAIL setup: {name}={exe!r} is not an executable")
-            return 1
-    only = set(sys.argv[1:])
-    failed = 0
-    for name, fn in CASES:
-        if only and name not in only:
-            continue
-        t0 = time.monotonic()
-        try:
-            fn()
-            print(f"ok {name} ({time.monotonic() - t0:.1f} s)")
-        except Skip as e:
-            print(f"ok {name} # SKIP {e}")
-        except Exception as e:  # noqa: BLE001 - every failure is reported, then the next case
-            failed += 1
-            print(f"FAIL {name}: {str(e) or type(e).__name__}")
-            traceback.print_exc(file=sys.stderr)
-        finally:
-            kill_all()
-        sys.stdout.flush()
-    if not failed:
-        shutil.rmtree(TMP, ignore_errors=True)
-    else:
-        print(f"(files of the failed run kept in {TMP})")
-    return 1 if failed else 0
-
-
 if __name__ == "__main__":
-    # A timeout kill from meson must still reach the finally below and kill the children.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
-    try:
-        sys.exit(main())
-    finally:
-        kill_all()
+    proc.main(CASES, TMP, kill_all, {"TAKEFILL": TAKEFILL, "TAKEFILLD": TAKEFILLD})

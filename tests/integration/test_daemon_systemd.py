@@ -3,7 +3,7 @@
 @sbindir@), it passes `systemd-analyze verify`, `systemd-analyze security --offline=true`
 rates it 2.0 or lower, it carries the settings the daemon relies on, and its ExecStart line
 works with the example config. Cases that need systemd-analyze are skipped cleanly where it
-is not installed. One line per case ("ok CASE", "ok CASE # SKIP why" or "FAIL CASE: why")."""
+is not installed. One line per case ("ok CASE (T s)", "ok CASE # SKIP why" or "FAIL CASE: why")."""
 
 from __future__ import annotations
 
@@ -13,7 +13,10 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import traceback
+
+sys.dont_write_bytecode = True  # no __pycache__ in the source tree
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import proc  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.normpath(os.path.join(HERE, "..", ".."))
@@ -24,8 +27,7 @@ TMP = tempfile.mkdtemp(prefix="tf-daemon-systemd-")
 MAX_EXPOSURE = 2.0
 
 
-class Skip(Exception):
-    pass
+Skip = proc.Skip
 
 
 def analyze() -> str:
@@ -137,25 +139,6 @@ CASES = [
 ]
 
 
-def main() -> int:
-    only = set(sys.argv[1:])
-    failed = 0
-    for name, fn in CASES:
-        if only and name not in only:
-            continue
-        try:
-            fn()
-            print(f"ok {name}")
-        except Skip as e:
-            print(f"ok {name} # SKIP {e}")
-        except Exception as e:  # noqa: BLE001 - every failure is reported, then the next case
-            failed += 1
-            print(f"FAIL {name}: {str(e) or type(e).__name__}")
-            traceback.print_exc(file=sys.stderr)
-        sys.stdout.flush()
-    shutil.rmtree(TMP, ignore_errors=True)
-    return 1 if failed else 0
-
-
 if __name__ == "__main__":
-    sys.exit(main())
+    # No binaries are required up front: the cases that need TAKEFILLD skip without it.
+    proc.main(CASES, TMP, lambda: None, {})

@@ -1,20 +1,23 @@
 #!/usr/bin/env python3
 """Integration test of `takefill fill` and `takefill eval` on real takes from $TF_TESTDATA
 (and the tennis truth from $TF_SHARED_DATA when present). Takes are exchanged as TRC, read
-back by a small TRC reader written here. One line per case ("ok CASE", "skip CASE: why" or
-"FAIL CASE: why"); exit 1 when any case fails."""
+back by takefile.read_trc (independent of the C reader). One line per case ("ok CASE (T s)",
+"ok CASE # SKIP why" or "FAIL CASE: why"); exit 1 when any case fails."""
 
 from __future__ import annotations
 
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
-import traceback
 import xml.etree.ElementTree as ET
+
+sys.dont_write_bytecode = True  # no __pycache__ in the source tree
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import proc  # noqa: E402
+import takefile as tk  # noqa: E402
 
 TAKEFILL = os.environ.get("TAKEFILL", "")
 DATA = os.environ.get("TF_TESTDATA", os.path.join(os.path.dirname(__file__), "..", "data"))
@@ -23,8 +26,7 @@ SHARED = os.environ.get("TF_SHARED_DATA",
 TMP = tempfile.mkdtemp(prefix="tf-fill-eval-")
 
 
-class Skip(Exception):
-    pass
+Skip = proc.Skip
 
 
 def data(name: str) -> str:
@@ -46,72 +48,14 @@ def ok_run(args: list[str], timeout: float = 240) -> subprocess.CompletedProcess
     return p
 
 
-# ---------------------------------------------------------------- TRC (independent reader)
-class Trc:
-    def __init__(self, path: str):
-        with open(path, encoding="utf-8", errors="replace") as f:
-            lines = f.read().split("\n")
-        self.header = lines[:5]
-        hdr = lines[3].rstrip("\r").split("\t")
-        self.names = [n for n in hdr[2:] if n]
-        self.rows: list[list[float]] = []
-        self.frame_no: list[str] = []
-        for line in lines[5:]:
-            line = line.rstrip("\r")
-            if not line.strip():
-                continue
-            f = line.split("\t")
-            vals = []
-            for s in f[2:2 + 3 * len(self.names)]:
-                s = s.strip()
-                vals.append(float(s) if s and s.lower() != "nan" else math.nan)
-            vals += [math.nan] * (3 * len(self.names) - len(vals))
-            self.frame_no.append(f[0])
-            self.rows.append(vals)
-        self.lines = lines
-
-    def index(self, name: str) -> int:
-        return self.names.index(name)
-
-    def at(self, row: int, m: int) -> tuple[float, float, float]:
-        v = self.rows[row]
-        return v[3 * m], v[3 * m + 1], v[3 * m + 2]
-
-    def missing(self, row: int, m: int) -> bool:
-        return any(math.isnan(x) for x in self.at(row, m))
-
-    def gaps(self, m: int) -> list[tuple[int, int]]:
-        """Interior missing runs (t1, t2) of marker m, rows 0-based."""
-        out, start, seen = [], None, False
-        for r in range(len(self.rows)):
-            if self.missing(r, m):
-                if start is None:
-                    start = r
-            else:
-                if start is not None and seen:
-                    out.append((start, r - 1))
-                start, seen = None, True
-        return out
-
-
+# ---------------------------------------------------------------- TRC
 def blank_span(src: str, dst: str, marker: str, t1: int, t2: int) -> None:
-    """Writes a copy of the TRC src with marker's fields blank on rows t1..t2."""
-    t = Trc(src)
-    m = t.index(marker)
-    out = t.lines[:5]
-    row = 0
-    for line in t.lines[5:]:
-        if not line.strip():
-            out.append(line)
-            continue
-        f = line.rstrip("\r").split("\t")
-        if t1 <= row <= t2:
-            for k in range(3):
-                f[2 + 3 * m + k] = ""
-        out.append("\t".join(f))
-        row += 1
-    with open(dst, "w", encoding="utf-8") as fh:
-        fh.write("\n".join(out))
+    """Writes a copy of the TRC src with marker missing on rows t1..t2."""
+    t = tk.read_trc(src)
+    m = t.names.index(marker)
+    for r in range(t1, t2 + 1):
+        t.rows[r][m] = None
+    tk.write_trc(dst, t.names, t.rows, t.rate, t.frames[0], t.units)
 
 
 def dist(a, b) -> float:
@@ -126,11 +70,11 @@ def case_fill_real_gaps_tennis() -> None:
     ok_run(["convert", src, tmp("tennis_nan.trc")])
     ok_run(["fill", src, "--out", tmp("tennis_filled.trc"), "--method", "linear",
             "--report", tmp("tennis.json")])
-    a, f = Trc(tmp("tennis_nan.trc")), Trc(tmp("tennis_filled.trc"))
+    a, f = tk.read_trc(tmp("tennis_nan.trc")), tk.read_trc(tmp("tennis_filled.trc"))
     assert a.names == f.names and len(a.rows) == len(f.rows)
     want = []
     for m in range(len(a.names)):
-        for t1, t2 in a.gaps(m):
+        for t1, t2 in tk.interior_runs(a.rows, m):
             want.append((a.names[m], t1, t2))
     assert len(want) == 10, f"expected the 10 gaps of the data README, found {len(want)}"
     rep = json.load(open(tmp("tennis.json")))
@@ -144,27 +88,27 @@ def case_fill_real_gaps_tennis() -> None:
                     "residual", "proxy_rmse", "why", "ms"):
             assert key in g, f"report gap lacks {key}"
     assert rep["filled"] == 10 and rep["failed"] == 0 and rep["skipped"] == 0
-    gapset = {(a.index(n), r) for n, t1, t2 in want for r in range(t1, t2 + 1)}
+    gapset = {(a.names.index(n), r) for n, t1, t2 in want for r in range(t1, t2 + 1)}
     for r in range(len(a.rows)):
         for m in range(len(a.names)):
             if (m, r) in gapset:
-                assert not f.missing(r, m), f"row {r} marker {a.names[m]} still missing"
-            elif a.missing(r, m):
-                assert f.missing(r, m)
+                assert f.rows[r][m] is not None, f"row {r} marker {a.names[m]} still missing"
+            elif a.rows[r][m] is None:
+                assert f.rows[r][m] is None
             else:
-                assert f.at(r, m) == a.at(r, m), f"row {r} marker {a.names[m]} changed"
+                assert f.rows[r][m] == a.rows[r][m], f"row {r} marker {a.names[m]} changed"
     # A straight line between the end rows: the midpoint of a gap is the mean of its ends.
     n, t1, t2 = want[0]
-    m = a.index(n)
-    ends = [(x + y) / 2 for x, y in zip(a.at(t1 - 1, m), a.at(t2 + 1, m))]
+    m = a.names.index(n)
+    ends = [(x + y) / 2 for x, y in zip(a.rows[t1 - 1][m], a.rows[t2 + 1][m])]
     if (t2 - t1) % 2 == 0:
         mid = f.at((t1 + t2) // 2, m)
         assert dist(mid, ends) < 1e-5, (mid, ends)
     truth_path = os.path.join(SHARED, "kineticstoolkit", "kinematics_tennis_serve.c3d")
     if os.path.exists(truth_path):
         ok_run(["convert", truth_path, tmp("tennis_truth.trc")])
-        t = Trc(tmp("tennis_truth.trc"))
-        errs = [dist(f.at(r, m), t.at(r, m)) for (m, r) in gapset]
+        t = tk.read_trc(tmp("tennis_truth.trc"))
+        errs = [dist(f.rows[r][m], t.rows[r][m]) for (m, r) in gapset]
         rmse_mm = 1000 * math.sqrt(sum(e * e for e in errs) / len(errs))
         # The gaps are 0.08 .. 0.84 s of a serve: a line is crude but within 20 cm.
         assert 0 < rmse_mm < 200, f"linear fill RMSE {rmse_mm:.1f} mm against the truth"
@@ -187,13 +131,14 @@ def case_fill_auto_tennis_no_solo() -> None:
         raise Skip("no truth in the shared data for the accuracy part")
     ok_run(["convert", truth_path, tmp("tennis_truth.trc")])
     ok_run(["fill", src, "--out", tmp("tennis_lin.trc"), "--method", "linear"])
-    t, f, lin = Trc(tmp("tennis_truth.trc")), Trc(tmp("tennis_auto.trc")), Trc(tmp("tennis_lin.trc"))
+    t = tk.read_trc(tmp("tennis_truth.trc"))
+    f, lin = tk.read_trc(tmp("tennis_auto.trc")), tk.read_trc(tmp("tennis_lin.trc"))
     ea, el = [], []
     for g in rep["gaps"]:
-        m = t.index(g["marker"])
+        m = t.names.index(g["marker"])
         for r in range(g["t1"], g["t2"] + 1):
-            ea.append(dist(f.at(r, m), t.at(r, m)))
-            el.append(dist(lin.at(r, m), t.at(r, m)))
+            ea.append(dist(f.rows[r][m], t.rows[r][m]))
+            el.append(dist(lin.rows[r][m], t.rows[r][m]))
     ra = 1000 * math.sqrt(sum(e * e for e in ea) / len(ea))
     rl = 1000 * math.sqrt(sum(e * e for e in el) / len(el))
     assert ra < 40 and ra < 0.5 * rl, f"auto {ra:.1f} mm, linear {rl:.1f} mm"
@@ -203,8 +148,8 @@ def case_fill_solo_walk() -> None:
     """walk_free_01 with R.Acromium blanked over 0.5 s, filled from walk_free_02 by solo
     and by auto: close to the truth (reference median 4 mm; bound 30 mm)."""
     blank_span(data("walk_free_01.trc"), tmp("walk_gap.trc"), "R.Acromium", 20, 49)
-    truth = Trc(data("walk_free_01.trc"))
-    m = truth.index("R.Acromium")
+    truth = tk.read_trc(data("walk_free_01.trc"))
+    m = truth.names.index("R.Acromium")
     for method in ("solo", "auto"):
         out = tmp(f"walk_{method}.trc")
         ok_run(["fill", tmp("walk_gap.trc"), "--solo", data("walk_free_02.trc"), "--out", out,
@@ -215,8 +160,8 @@ def case_fill_solo_walk() -> None:
         assert (gaps[0]["t1"], gaps[0]["t2"], gaps[0]["frames"]) == (20, 49, 30)
         if gaps[0]["status"] != "filled":
             raise AssertionError(f"{method}: gap not filled: {gaps[0].get('why')}")
-        f = Trc(out)
-        errs = [dist(f.at(r, m), truth.at(r, m)) for r in range(20, 50)]
+        f = tk.read_trc(out)
+        errs = [dist(f.rows[r][m], truth.rows[r][m]) for r in range(20, 50)]
         rmse = math.sqrt(sum(e * e for e in errs) / len(errs))
         assert rmse < 30, f"{method}: RMSE {rmse:.1f} mm"
         if method == "solo":
@@ -234,10 +179,10 @@ def case_fill_options() -> None:
     for g in rep["gaps"]:
         assert (g["status"] == "skipped") == (g["seconds"] > 0.3), g
     assert rep["skipped"] > 0 and rep["filled"] > 0
-    f = Trc(tmp("t2.trc"))
+    f = tk.read_trc(tmp("t2.trc"))
     for g in rep["gaps"]:
-        m = f.index(g["marker"])
-        assert f.missing(g["t1"], m) == (g["status"] == "skipped")
+        m = f.names.index(g["marker"])
+        assert (f.rows[g["t1"]][m] is None) == (g["status"] == "skipped")
     ok_run(["fill", src, "--out", tmp("t3.trc"), "--method", "linear", "--markers", "RFHD",
             "--report", tmp("t3.json")])
     rep = json.load(open(tmp("t3.json")))
@@ -324,31 +269,11 @@ def case_bad_arguments() -> None:
         assert p.returncode == 0 and "usage" in p.stdout, args
 
 
-CASES = [case_fill_real_gaps_tennis, case_fill_auto_tennis_no_solo, case_fill_solo_walk, case_fill_options,
-         case_eval_table_json_plot, case_eval_cluster_and_tables, case_bad_arguments]
-
-
-def main() -> int:
-    if not TAKEFILL or not os.path.exists(TAKEFILL):
-        print("FAIL setup: TAKEFILL is not set to the binary")
-        return 1
-    failed = 0
-    try:
-        for case in CASES:
-            name = case.__name__[5:]
-            try:
-                case()
-                print(f"ok {name}")
-            except Skip as e:
-                print(f"skip {name}: {e}")
-            except Exception as e:  # noqa: BLE001 - report every failure and go on
-                failed += 1
-                print(f"FAIL {name}: {e}")
-                traceback.print_exc(limit=3)
-    finally:
-        shutil.rmtree(TMP, ignore_errors=True)
-    return 1 if failed else 0
+CASES = [(fn.__name__[5:], fn) for fn in (
+    case_fill_real_gaps_tennis, case_fill_auto_tennis_no_solo, case_fill_solo_walk,
+    case_fill_options, case_eval_table_json_plot, case_eval_cluster_and_tables,
+    case_bad_arguments)]
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    proc.main(CASES, TMP, lambda: None, {"TAKEFILL": TAKEFILL})

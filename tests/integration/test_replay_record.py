@@ -9,33 +9,25 @@ from __future__ import annotations
 
 import math
 import os
-import select
-import shutil
-import signal
 import socket
 import struct
 import subprocess
 import sys
 import tempfile
 import time
-import traceback
 
 sys.dont_write_bytecode = True  # no __pycache__ in the source tree
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import proc  # noqa: E402
 import sdk2wire as w  # noqa: E402
+import takefile as tk  # noqa: E402
 
 TAKEFILL = os.environ.get("TAKEFILL", "")
 DATA = os.environ.get("TF_TESTDATA", os.path.join(os.path.dirname(__file__), "..", "data"))
 TMP = tempfile.mkdtemp(prefix="tf-replay-record-")
 
 
-class Skip(Exception):
-    pass
-
-
-def f32(v: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", v))[0]
+Skip = proc.Skip
 
 
 def data(name: str) -> str:
@@ -73,11 +65,7 @@ def start_replay(args: list[str], name: str = "replay", sdk2: bool = False):
     return p, int(port), int(s[2].rsplit(":", 1)[1]), s[4]
 
 
-def wait_exit(p: subprocess.Popen, timeout: float, what: str) -> int:
-    try:
-        return p.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        raise AssertionError(f"{what} did not exit within {timeout} s; stderr: {stderr_of(p)}")
+wait_exit = proc.wait_exit
 
 
 def record(port: int, out: str, name: str, extra=()) -> subprocess.Popen:
@@ -92,36 +80,6 @@ def recorded_count(p: subprocess.Popen) -> int:
 
 
 # ---------------------------------------------------------------- take readers
-def read_trc(path: str) -> dict:
-    """A TRC as {'rate', 'units', 'labels', 'frames': [Frame#], 'rows': [[xyz|None]]} with
-    values rounded to float32 the way the C reader stores them."""
-    with open(path, encoding="latin-1") as f:
-        lines = f.read().replace("\r", "").split("\n")
-    keys = [k.strip() for k in lines[1].split("\t")]
-    vals = [v.strip() for v in lines[2].split("\t")]
-    hdr = dict(zip(keys, vals))
-    nm = int(hdr["NumMarkers"])
-    labels = [x.strip() for x in lines[3].split("\t")[2::3]][:nm]
-    frames, rows = [], []
-    for ln in lines[5:]:
-        if not ln.strip():
-            continue
-        fields = ln.split("\t")
-        frames.append(int(fields[0]))
-        v = fields[2:2 + 3 * nm]
-        v += [""] * (3 * nm - len(v))
-        row = []
-        for i in range(nm):
-            t = [x.strip() for x in v[3 * i:3 * i + 3]]
-            if any(x == "" or x.lower() == "nan" for x in t):
-                row.append(None)
-            else:
-                row.append(tuple(f32(float(x)) for x in t))
-        rows.append(row)
-    return {"rate": float(hdr["DataRate"]), "units": hdr["Units"], "labels": labels,
-            "frames": frames, "rows": rows}
-
-
 def _c3d_params(d: bytes, p: int) -> dict:
     """C3D parameter section as {'GROUP': {'PARAM': value}} (Intel byte order)."""
     groups: dict[int, str] = {}
@@ -239,8 +197,8 @@ class Client:
 
 # ---------------------------------------------------------------- cases
 def case_trc_two_recorders():
-    src = read_trc(data("Res16bits.trc"))
-    assert sum(m is None for r in src["rows"] for m in r) > 0, "source has no blanks"
+    src = tk.read_trc(data("Res16bits.trc"))
+    assert sum(m is None for r in src.rows for m in r) > 0, "source has no blanks"
     rp, port = start_replay([data("Res16bits.trc"), "--speed", "10", "--wait-clients", "2"])
     outs = [os.path.join(TMP, f"rec{i}.trc") for i in (1, 2)]
     recs = [record(port, o, f"rec{i}") for i, o in enumerate(outs, 1)]
@@ -251,11 +209,11 @@ def case_trc_two_recorders():
     rc = wait_exit(rp, 10, "replay")
     assert rc == 0, f"replay exit {rc}: {stderr_of(rp)}"
     for o in outs:
-        got = read_trc(o)
-        assert got["labels"] == src["labels"], f"{o}: labels differ"
-        assert got["frames"] == src["frames"], f"{o}: frame numbers differ"
-        assert abs(got["rate"] - src["rate"]) < 1e-6, f"{o}: rate {got['rate']}"
-        same_rows(got["rows"], src["rows"], o)
+        got = tk.read_trc(o)
+        assert got.names == src.names, f"{o}: labels differ"
+        assert got.frames == src.frames, f"{o}: frame numbers differ"
+        assert abs(got.rate - src.rate) < 1e-6, f"{o}: rate {got.rate}"
+        same_rows(got.rows, src.rows, o)
 
 
 HIDES = [("RSHO", "60+30", 60, 30), ("LELB", "1.0+0.25", 120, 30),
@@ -297,11 +255,11 @@ def case_hide_c3d():
 
 
 def case_raw_client():
-    src = read_trc(data("Res16bits.trc"))
+    src = tk.read_trc(data("Res16bits.trc"))
     rp, port = start_replay([data("Res16bits.trc"), "--speed", "10"])
     c = Client(port)
     bodies = c.handshake()
-    assert len(bodies) == 1 and bodies[0][1] == src["labels"], f"BODYDEFS {bodies!r:.200}"
+    assert len(bodies) == 1 and bodies[0][1] == src.names, f"BODYDEFS {bodies!r:.200}"
     requests = ["GetContextFrameRate", "GetUpAxis", "GetConversionToMillimeters", "NoSuchThing"]
     for q in requests:
         c.send(w.GENERAL_REQUEST, w.pack_general_request(q))
@@ -338,7 +296,7 @@ def case_raw_client():
         missing = sum(m is None for m in markers)
         n_missing += missing
         assert raw.count(xempty3) == missing, f"frame {i}: missing markers not sent as XEMPTY"
-        assert markers == src["rows"][i], f"frame {i}: values differ from the source"
+        assert markers == src.rows[i], f"frame {i}: values differ from the source"
         assert fr["has_trailer"] and fr["delay"] == 0.0, f"frame {i}: trailer {fr['delay']}"
         ts = fr.get("host_ts")
         assert ts and ts[0] == ts[1] and ts[0] > 0, f"frame {i}: tag 101 {ts}"
@@ -467,13 +425,13 @@ def case_max():
     assert rc == 0, f"record exit {rc}: {stderr_of(r)}"
     assert recorded_count(r) == 1092, stderr_of(r)
     assert wait_exit(rp, 10, "replay") == 0, stderr_of(rp)
-    got = read_trc(out)
-    assert got["frames"] == list(range(src["first"], src["first"] + 1092)), "frame numbers"
-    assert got["units"] == "mm", f"units {got['units']}"
+    got = tk.read_trc(out)
+    assert got.frames == list(range(src["first"], src["first"] + 1092)), "frame numbers"
+    assert got.units == "mm", f"units {got.units}"
     # The source is in metres; the stream and the recording are millimetres.
-    want = [[None if m is None else tuple(f32(c * 1000.0) for c in m) for m in row]
+    want = [[None if m is None else tuple(tk.f32(c * 1000.0) for c in m) for m in row]
             for row in src["rows"]]
-    same_rows(got["rows"], want, "max.trc")
+    same_rows(got.rows, want, "max.trc")
     assert took < 20, f"--max took {took:.1f} s for 1092 frames"
     print(f"   --max: 1092 frames recorded in {took:.2f} s")
 
@@ -546,11 +504,11 @@ def case_record_fake_server():
         assert not errors, errors[0]
         err = stderr_of(r)
         assert rc == want_rc and want_text in err, f"{ending}: exit {rc}, stderr {err!r}"
-        got = read_trc(out)
-        assert got["labels"] == ["A:m1", "A:m2", "B:n1"], f"{ending}: labels {got['labels']}"
-        assert got["frames"] == [10, 11, 12, 13] and got["rate"] == 50.0, \
-            f"{ending}: frames {got['frames']} rate {got['rate']}"
-        rows = got["rows"]
+        got = tk.read_trc(out)
+        assert got.names == ["A:m1", "A:m2", "B:n1"], f"{ending}: labels {got.names}"
+        assert got.frames == [10, 11, 12, 13] and got.rate == 50.0, \
+            f"{ending}: frames {got.frames} rate {got.rate}"
+        rows = got.rows
         assert rows[2] == [None, None, None], f"{ending}: the lost frame 12 is not blank"
         assert rows[1] == [(11.0, 1.5, 2.25), (7.0, 8.0, 9.0), (-11.0, 0.5, 0.125)], \
             f"{ending}: PATCH of frame 11 not applied: {rows[1]}"
@@ -571,40 +529,5 @@ CASES = [
 ]
 
 
-def main() -> int:
-    if not TAKEFILL or not os.access(TAKEFILL, os.X_OK):
-        print(f"FAIL setup: TAKEFILL={TAKEFILL!r} is not an executable")
-        return 1
-    only = set(sys.argv[1:])
-    failed = 0
-    for name, fn in CASES:
-        if only and name not in only:
-            continue
-        t0 = time.monotonic()
-        try:
-            fn()
-            print(f"ok {name} ({time.monotonic() - t0:.1f} s)")
-        except Skip as e:
-            print(f"ok {name} # SKIP {e}")
-        except Exception as e:  # noqa: BLE001 - every failure is reported, then the next case
-            failed += 1
-            detail = str(e) or type(e).__name__
-            print(f"FAIL {name}: {detail}")
-            traceback.print_exc(file=sys.stderr)
-        finally:
-            kill_all()
-        sys.stdout.flush()
-    if not failed:
-        shutil.rmtree(TMP, ignore_errors=True)
-    else:
-        print(f"(files of the failed run kept in {TMP})")
-    return 1 if failed else 0
-
-
 if __name__ == "__main__":
-    # A timeout kill from meson must still reach the finally below and kill the children.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
-    try:
-        sys.exit(main())
-    finally:
-        kill_all()
+    proc.main(CASES, TMP, kill_all, {"TAKEFILL": TAKEFILL})

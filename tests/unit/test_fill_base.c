@@ -599,6 +599,66 @@ static void test_walk_free_region_hidden(void **state) {
     tf_take_done(&a);
 }
 
+/* Live: with window_only the method reads rows t0..t3 only, so filling the whole take gives
+ * the same values, bit for bit, as filling a copy cut to the window. The daemon relies on
+ * it: its job owns exactly that window, and `takefill fill --live` must agree with it. */
+static void test_window_only_equals_cut_take(void **state) {
+    (void)state;
+    tf_take a;
+    if (!load_take("TF_TESTDATA", "walk_free_01.trc", &a)) {
+        skip();
+        return;
+    }
+    long m = tf_take_find(&a, "R.Wrist.Lat");
+    assert_true(m >= 0);
+    hide(&a, (uint32_t)m, 30, 39);
+    tf_fill_params live;
+    tf_fill_params_live(&live, 2.0, 0.2, a.rate_hz); /* 12 frames: side min(2 * 9, 12) */
+    assert_int_equal(live.context_max, 12);
+    assert_true(live.window_only);
+    tf_fill_job job = make_job(&a, (uint32_t)m, 30, 39, &live);
+    uint32_t t0, t3;
+    tf_fill_window(&job, &t0, &t3);
+    assert_int_equal(t0, 18);
+    assert_int_equal(t3, 51);
+    tf_take cut;
+    tf_take_init(&cut);
+    assert_int_equal(tf_take_copy(&cut, &a), 0);
+    assert_int_equal(tf_take_cut(&cut, t0, t3 + 1, 1), 0);
+    tf_fill_params plain = live;
+    plain.window_only = false;
+    tf_fill_job cjob = make_job(&cut, (uint32_t)m, 30 - t0, 39 - t0, &plain);
+    static const tf_fill_method all[] = {TF_FILL_LINEAR, TF_FILL_SPLINE, TF_FILL_RIGID,
+                                         TF_FILL_PCA, TF_FILL_AUTO};
+    for (size_t i = 0; i < sizeof(all) / sizeof(all[0]); i++) {
+        float w[30], c[30];
+        tf_fill_report rw, rc;
+        memset(&rw, 0, sizeof(rw));
+        memset(&rc, 0, sizeof(rc));
+        int e1 = tf_fill(all[i], &job, w, &rw), e2 = tf_fill(all[i], &cjob, c, &rc);
+        assert_int_equal(e1, e2);
+        if (e1 == 0)
+            assert_memory_equal(w, c, sizeof(w));
+        assert_int_equal(rw.method, rc.method);
+    }
+    tf_take_done(&cut);
+    tf_take_done(&a);
+}
+
+static void test_live_params_and_method(void **state) {
+    (void)state;
+    tf_fill_params p;
+    tf_fill_params_live(&p, 1.5, 2.0, 120.0);
+    assert_true(p.k == 1.5 && p.context_max == 240 && p.window_only);
+    tf_fill_params_live(&p, 2.0, 0.0, 120.0);
+    assert_int_equal(p.context_max, 0); /* 0 = no cap, as fill.context_max_s says */
+    tf_fill_params_live(&p, 2.0, 2.0, NAN);
+    assert_int_equal(p.context_max, 0);
+    assert_int_equal(tf_fill_live_method(TF_FILL_SOLO, 12, 12), TF_FILL_SPLINE);
+    assert_int_equal(tf_fill_live_method(TF_FILL_SOLO, 13, 12), TF_FILL_SOLO);
+    assert_int_equal(tf_fill_live_method(TF_FILL_AUTO, 1, 0), TF_FILL_AUTO);
+}
+
 int main(void) {
     const struct CMUnitTest tests[] = {
         cmocka_unit_test(test_linear_straight_line),
@@ -610,6 +670,8 @@ int main(void) {
         cmocka_unit_test(test_pca_too_few_training_rows),
         cmocka_unit_test(test_walk_free_medians),
         cmocka_unit_test(test_walk_free_region_hidden),
+        cmocka_unit_test(test_window_only_equals_cut_take),
+        cmocka_unit_test(test_live_params_and_method),
     };
     return cmocka_run_group_tests(tests, NULL, NULL);
 }
