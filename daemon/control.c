@@ -12,6 +12,7 @@
 #include <sys/un.h>
 #include <unistd.h>
 
+#include "ctlreq.h"
 #include "tf_error.h"
 
 /* The protocol, as `takefill status` and scripts see it:
@@ -379,90 +380,29 @@ static void do_reload(ctl_client *cl, const cJSON *req) {
     client_send(cl, r);
 }
 
-static const char *const commands[] = {"status", "spans", "fill", "clients", "config", "reload"};
-#define N_COMMANDS (sizeof(commands) / sizeof(commands[0]))
-
-static bool is_blank(char ch) { return ch == ' ' || ch == '\t' || ch == '\r' || ch == '\n'; }
-
 /* One request line (without its newline). */
 static void handle_line(ctl_client *cl, const char *line, size_t len) {
-    while (len > 0 && is_blank(line[len - 1]))
-        len--;
-    size_t lead = 0;
-    while (lead < len && is_blank(line[lead]))
-        lead++;
-    if (lead == len)
+    tf_ctl_request rq;
+    const char *code = NULL;
+    char why[256];
+    int r = tf_ctl_request_parse(line, len, &rq, &code, why, sizeof(why));
+    if (r == 1)
         return; /* a blank line is no request */
-
-    const char *end = NULL;
-    cJSON *req = cJSON_ParseWithLengthOpts(line, len, &end, false);
-    if (!req) {
-        size_t at = end && end >= line && end <= line + len ? (size_t)(end - line) : 0;
-        refuse(cl, NULL, "bad_json", "byte %zu: not valid JSON", at);
+    if (r < 0) {
+        refuse(cl, rq.json, code, "%s", why);
+        tf_ctl_request_done(&rq);
         return;
     }
-    size_t at = (size_t)(end - line);
-    while (at < len && is_blank(line[at]))
-        at++;
-    if (at < len) {
-        refuse(cl, NULL, "bad_json", "byte %zu: text after the JSON value", at);
-        goto out;
-    }
-    if (!cJSON_IsObject(req)) {
-        refuse(cl, NULL, "bad_request", "a request is a JSON object, e.g. {\"cmd\":\"status\"}");
-        goto out;
-    }
-
-    const cJSON *cmd = NULL, *section = NULL, *id = NULL;
-    for (const cJSON *it = req->child; it; it = it->next) {
-        const cJSON **slot = strcmp(it->string, "cmd") == 0       ? &cmd
-                             : strcmp(it->string, "section") == 0 ? &section
-                             : strcmp(it->string, "id") == 0      ? &id
-                                                                  : NULL;
-        if (!slot) {
-            refuse(cl, req, "bad_request", "unknown key '%.64s' (keys: cmd, section, id)",
-                   it->string);
-            goto out;
-        }
-        if (*slot) {
-            refuse(cl, req, "bad_request", "duplicate key '%s'", it->string);
-            goto out;
-        }
-        *slot = it;
-    }
-    if (!cJSON_IsString(cmd)) {
-        refuse(cl, req, "bad_request", "\"cmd\" %s", cmd ? "must be a string" : "is missing");
-        goto out;
-    }
-    const char *name = cmd->valuestring;
-    size_t k = 0;
-    while (k < N_COMMANDS && strcmp(commands[k], name) != 0)
-        k++;
-    if (k == N_COMMANDS) {
-        refuse(cl, req, "unknown_command",
-               "unknown command '%.64s' (commands: status, spans, fill, clients, config, reload)",
-               name);
-        goto out;
-    }
-    if (section && strcmp(name, "status") != 0) {
-        refuse(cl, req, "bad_request", "\"section\" belongs to \"status\" only");
-        goto out;
-    }
-    if (section && !cJSON_IsString(section)) {
-        refuse(cl, req, "bad_request", "\"section\" must be a string");
-        goto out;
-    }
     tf_log(&cl->ctl->d->log, TF_LOG_DEBUG, TF_LG_CTL, "client %llu: %s%s%s",
-           (unsigned long long)cl->id, name, section ? " " : "",
-           section ? section->valuestring : "");
-    if (strcmp(name, "reload") == 0)
-        do_reload(cl, req);
-    else if (strcmp(name, "status") == 0)
-        do_status(cl, req, name, section ? section->valuestring : NULL);
+           (unsigned long long)cl->id, rq.cmd, rq.section ? " " : "",
+           rq.section ? rq.section : "");
+    if (strcmp(rq.cmd, "reload") == 0)
+        do_reload(cl, rq.json);
+    else if (strcmp(rq.cmd, "status") == 0)
+        do_status(cl, rq.json, rq.cmd, rq.section);
     else
-        do_status(cl, req, name, name); /* spans, fill, clients, config: that section */
-out:
-    cJSON_Delete(req);
+        do_status(cl, rq.json, rq.cmd, rq.cmd); /* spans, fill, clients, config: that section */
+    tf_ctl_request_done(&rq);
 }
 
 /* Appends n bytes to the pending line; false on no memory. len + n <= max_request. */

@@ -226,3 +226,23 @@ int tf_cli_parse_hostport(const char *s, char *host, size_t host_cap, int *ret_p
     *ret_port = (int)port;
     return 0;
 }
+
+int tf_cli_parse_connect(const char *cmd, const char *v, char *host, size_t host_cap,
+                         int *ret_port) {
+    int port = 0;
+    if (tf_cli_parse_hostport(v, host, host_cap, &port) < 0 || port == 0) {
+        tf_cli_error(cmd, "--connect %s: expected HOST:PORT", v);
+        return TF_E_ARG;
+    }
+    *ret_port = port;
+    return 0;
+}
+
+int tf_cli_parse_channel(const char *cmd, const char *v, uint32_t *ret_channel) {
+    if (strcmp(v, "live") == 0 || strcmp(v, "corrected") == 0) {
+        *ret_channel = v[0] == 'c';
+        return 0;
+    }
+    tf_cli_error(cmd, "--channel %s: expected live or corrected", v);
+    return TF_E_ARG;
+}

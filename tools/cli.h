@@ -17,7 +17,7 @@ typedef struct tf_cmd {
 } tf_cmd;
 
 extern const tf_cmd tf_cmd_info, tf_cmd_convert, tf_cmd_replay, tf_cmd_record, tf_cmd_bench,
-    tf_cmd_fill, tf_cmd_eval, tf_cmd_status;
+    tf_cmd_fill, tf_cmd_eval, tf_cmd_status, tf_cmd_probe;
 
 /* `takefill bench match` (tools/bench_match.c): argv[0] is "match". */
 int tf_bench_match(int argc, char **argv);
@@ -50,6 +50,11 @@ int tf_cli_save_take(const char *cmd, const char *path, const tf_take *t);
 void tf_cli_stem(const char *path, char *out, size_t cap);
 /* "HOST:PORT" (PORT 0..65535; "[::1]:P" for IPv6). 0 or TF_E_ARG. */
 int tf_cli_parse_hostport(const char *s, char *host, size_t host_cap, int *ret_port);
+/* The clients' shared options: --connect HOST:PORT (port 1..65535) and --channel
+ * live|corrected (0 / 1). 0, or the error printed as `takefill CMD: ...` and TF_E_ARG. */
+int tf_cli_parse_connect(const char *cmd, const char *v, char *host, size_t host_cap,
+                         int *ret_port);
+int tf_cli_parse_channel(const char *cmd, const char *v, uint32_t *ret_channel);
 /* Strict number parsing: the whole string must be a number within [lo, hi]. */
 int tf_cli_parse_double(const char *s, double lo, double hi, double *ret);
 int tf_cli_parse_long(const char *s, long lo, long hi, long *ret);

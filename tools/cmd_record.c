@@ -100,21 +100,12 @@ static int parse_args(int argc, char **argv, record_opts *o) {
         const char *v;
         bool err = false;
         if ((v = tf_cli_opt_value(CMD, argc, argv, &i, "--connect", &err))) {
-            if (tf_cli_parse_hostport(v, o->host, sizeof(o->host), &o->port) < 0 ||
-                o->port == 0) {
-                tf_cli_error(CMD, "--connect %s: expected HOST:PORT", v);
+            if (tf_cli_parse_connect(CMD, v, o->host, sizeof(o->host), &o->port) < 0)
                 return TF_E_ARG;
-            }
             have_connect = true;
         } else if (!err && (v = tf_cli_opt_value(CMD, argc, argv, &i, "--channel", &err))) {
-            if (strcmp(v, "live") == 0) {
-                o->channel = 0;
-            } else if (strcmp(v, "corrected") == 0) {
-                o->channel = 1;
-            } else {
-                tf_cli_error(CMD, "--channel %s: expected live or corrected", v);
+            if (tf_cli_parse_channel(CMD, v, &o->channel) < 0)
                 return TF_E_ARG;
-            }
         } else if (!err && (v = tf_cli_opt_value(CMD, argc, argv, &i, "--out", &err))) {
             o->out = v;
         } else if (!err && (v = tf_cli_opt_value(CMD, argc, argv, &i, "--frames", &err))) {

@@ -7,7 +7,7 @@
 
 static const tf_cmd *const commands[] = {
     &tf_cmd_info, &tf_cmd_convert, &tf_cmd_replay, &tf_cmd_record,
-    &tf_cmd_fill, &tf_cmd_eval, &tf_cmd_status, &tf_cmd_bench,
+    &tf_cmd_fill, &tf_cmd_eval, &tf_cmd_status, &tf_cmd_bench, &tf_cmd_probe,
 };
 #define N_COMMANDS (sizeof(commands) / sizeof(commands[0]))
 

@@ -9,6 +9,7 @@ fuzz_targets = {
   'spans' : core_dep,
   'release' : core_dep,
   'config' : config_dep,
+  'ctlreq' : ctlreq_dep,
 }
 foreach name, dep : fuzz_targets
   src = 'fuzz_' + name + '.c'

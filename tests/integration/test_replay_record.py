@@ -7,6 +7,7 @@ of its case, whatever happened."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import socket
@@ -517,6 +518,29 @@ def case_record_fake_server():
         assert "gaps: 1" in err, f"{ending}: the iFrame gap is not reported: {err!r}"
 
 
+def case_probe():
+    """`takefill probe`: N connections from one process get every frame once, in order,
+    with latencies that make sense; a server that is not there is exit 1."""
+    n = len(tk.read_trc(data("Res16bits.trc")).rows)
+    rp, port = start_replay([data("Res16bits.trc"), "--wait-clients", "3"])
+    pr = spawn(["probe", "--connect", f"127.0.0.1:{port}", "--clients", "3", "--frames", str(n),
+                "--json"], "probe")
+    assert wait_exit(pr, 20, "probe") == 0, stderr_of(pr)
+    out = json.loads(pr.stdout.read().decode().strip().splitlines()[-1])
+    assert out["clients"] == 3 and out["frames"] == [n] * 3 and out["frames_total"] == 3 * n, out
+    assert out["lost"] == [0, 0, 0] and out["dup"] == [0, 0, 0], out
+    assert 0 < out["p50_us"] <= out["p99_us"] <= out["max_us"], out
+    assert wait_exit(rp, 10, "replay") == 0, stderr_of(rp)
+    # Nothing listening on a port just freed: a clear failure, exit 1.
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    dead = s.getsockname()[1]
+    s.close()
+    bad = spawn(["probe", "--connect", f"127.0.0.1:{dead}", "--seconds", "1"], "probe-dead")
+    assert wait_exit(bad, 20, "probe") == 1, f"probe on a dead port: {stderr_of(bad)}"
+    assert stderr_of(bad).strip(), "probe on a dead port said nothing"
+
+
 CASES = [
     ("trc_two_recorders", case_trc_two_recorders),
     ("hide_c3d", case_hide_c3d),
@@ -526,6 +550,7 @@ CASES = [
     ("pacing", case_pacing),
     ("max", case_max),
     ("record_fake_server", case_record_fake_server),
+    ("probe", case_probe),
 ]
 
 
