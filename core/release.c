@@ -1,5 +1,6 @@
 /* The corrected channel's release scheduler: a fixed ring of held frames, released in order. */
 #include <stdlib.h>
+#include <string.h>
 
 #include "tf_error.h"
 #include "tf_release.h"
@@ -37,6 +38,8 @@ tf_release *tf_release_new(size_t capacity, uint64_t budget_ns) {
         free(r);
         return NULL;
     }
+    /* Resident from the start, as the ring is: no page faults on the frame path later. */
+    memset(r->slot, 0, capacity * sizeof(*r->slot));
     r->cap = capacity;
     r->budget_ns = budget_ns;
     r->next_seq = TF_RELEASE_NONE;

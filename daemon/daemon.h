@@ -202,6 +202,10 @@ const struct sockaddr *tf_downstream_addr(const tf_downstream *s);
 void tf_downstream_broadcast(tf_downstream *s, uint32_t channel, tf_msgbuf *frame);
 /* Writes one PATCH payload to every corrected-channel client. */
 void tf_downstream_patch(tf_downstream *s, tf_msgbuf *patch);
+/* Hands what is gathered for this loop turn to the kernel now, instead of at the turn's
+ * end: the fill calls it before slow work on the loop thread, so live frames already
+ * broadcast do not wait for it. */
+void tf_downstream_flush(tf_downstream *s);
 /* New definitions: DEFS_CHANGED to every client. */
 void tf_downstream_defs_changed(tf_downstream *s);
 void tf_downstream_close(tf_downstream *s, void (*done)(tf_daemon *d));

@@ -658,6 +658,11 @@ void tf_downstream_patch(tf_downstream *s, tf_msgbuf *patch) {
     fanout(s, 1, TF_PKT_PATCH, patch);
 }
 
+void tf_downstream_flush(tf_downstream *s) {
+    if (s && !s->closing)
+        flush_all(s);
+}
+
 void tf_downstream_defs_changed(tf_downstream *s) {
     if (!s || s->closing)
         return;

@@ -678,6 +678,9 @@ static void after_work(uv_work_t *w, int status) {
 /* A span's context has arrived (or never will): fill it now or queue its job. */
 static void dispatch(tf_filler *f, fspan *fs, uint64_t now) {
     tf_daemon *d = f->d;
+    /* Copying a window (up to a few hundred kB) or a spline takes tens of microseconds:
+     * the live frame this row came in must not wait behind it. */
+    tf_downstream_flush(d->down);
     body_fill *bf = &f->bodies[fs->body];
     fs->ready_ns = now;
     fs->method = tf_fill_live_method(f->method, fs->span.length, d->cfg.fill.short_max);
