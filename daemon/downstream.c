@@ -1,6 +1,7 @@
 /* takefilld's downstream: the TCP server of the native framing that fans each frame out to
  * every subscribed client, cutting off (or, for latest-only viewers, thinning) slow ones. */
 #include <inttypes.h>
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -28,10 +29,23 @@
 typedef struct ds_batch {
     uv_write_t req;
     unsigned n;
+    unsigned frames;       /* of them, broadcast frames (the per-client accounting) */
+    bool is_frame[DS_BATCH_MAX];
     size_t bytes;
     tf_msgbuf *payload[DS_BATCH_MAX];
     uint8_t hdr[DS_BATCH_MAX][TF_TKFL_HDR];
 } ds_batch;
+
+/* A client that has left, as the status "clients" section keeps it. */
+#define DS_DEPARTED 64
+typedef struct ds_departed {
+    char addr[64];
+    char why[160];
+    int channel;           /* -1: never subscribed */
+    bool latest_only;
+    double connected_s;
+    uint64_t offered, sent, dropped, refused, written, unsent;
+} ds_departed;
 
 typedef struct ds_client {
     tf_conn conn;          /* conn.data points back here */
@@ -41,7 +55,13 @@ typedef struct ds_client {
     char addr[64];
     uint64_t connected_ns;
     uint64_t last_tx_ns;   /* when the last message was queued, for heartbeats */
-    uint64_t frames_sent, frames_dropped, patches_sent;
+    /* Accounting (status; docs/RELIABILITY.md): every frame released on its channel while
+     * it was subscribed is offered; offered = sent + dropped (latest only) + refused (could
+     * not be queued), and once its writes are done sent = written + unsent (queued but cut
+     * off or failed before the kernel took it). */
+    uint64_t frames_offered, frames_sent, frames_dropped, frames_refused;
+    uint64_t frames_written, frames_unsent, patches_sent;
+    char why[160];         /* why it left, once it is leaving */
     uint32_t channel, flags;
     uint32_t defs_gen;     /* generation of the definitions it was last sent */
     bool counted;          /* holds one of max_clients (refused clients do not) */
@@ -71,6 +91,9 @@ struct tf_downstream {
     uint8_t me[TF_ME_SIZE];
     tf_ratelimit rl_accept, rl_drop;
     void (*done)(tf_daemon *d);
+    /* The last DS_DEPARTED clients that left, with their final accounting. */
+    ds_departed departed[DS_DEPARTED];
+    uint64_t n_departed;
 };
 
 /* ---- helpers ---- */
@@ -98,9 +121,22 @@ static void batch_free(ds_batch *b) {
     free(b);
 }
 
+/* A batch that will never reach the kernel: its frames are unsent. */
+static void batch_discard(ds_client *c, ds_batch *b) {
+    if (!b)
+        return;
+    c->frames_unsent += b->frames;
+    batch_free(b);
+}
+
 static void batch_written(uv_write_t *req, int status) {
     ds_batch *b = (ds_batch *)req;
     tf_conn *conn = req->handle->data;
+    ds_client *c = conn->data;
+    if (status == 0)
+        c->frames_written += b->frames;
+    else
+        c->frames_unsent += b->frames;
     batch_free(b);
     /* A failed write means the peer is gone: nothing later can reach it either. */
     if (status < 0 && status != UV_ECANCELED)
@@ -114,7 +150,7 @@ static void client_flush(ds_client *c) {
         return;
     c->batch = NULL;
     if (!tf_conn_usable(&c->conn)) {
-        batch_free(b);
+        batch_discard(c, b);
         return;
     }
     uv_buf_t bufs[2 * DS_BATCH_MAX];
@@ -131,9 +167,21 @@ static void client_flush(ds_client *c) {
     if (r == UV_EAGAIN || r == UV_ENOSYS)
         r = 0;
     if (r < 0) {
-        batch_free(b);
+        batch_discard(c, b);
         tf_conn_close(&c->conn);
         return;
+    }
+    /* The frames the try wrote whole are written; the rest go with the request. */
+    size_t whole = (size_t)r;
+    for (unsigned i = 0; i < b->n; i++) {
+        size_t len = TF_TKFL_HDR + (b->payload[i] ? b->payload[i]->len : 0);
+        if (whole < len)
+            break;
+        whole -= len;
+        if (b->is_frame[i]) {
+            c->frames_written++;
+            b->frames--;
+        }
     }
     size_t done = (size_t)r;
     unsigned first = 0;
@@ -178,7 +226,8 @@ static size_t client_pending(const ds_client *c) {
 
 /* Queues one message (payload NULL = empty) behind the ones already gathered, and notes the
  * time for the heartbeat. The message gets its seq now, so the order is the call order. */
-static int client_send(ds_client *c, uint16_t type, tf_msgbuf *payload, uint64_t now) {
+static int client_queue_msg(ds_client *c, uint16_t type, tf_msgbuf *payload, uint64_t now,
+                            bool frame) {
     if (!tf_conn_usable(&c->conn))
         return UV_EPIPE;
     size_t n = payload ? payload->len : 0;
@@ -191,8 +240,11 @@ static int client_send(ds_client *c, uint16_t type, tf_msgbuf *payload, uint64_t
             return TF_E_NOMEM;
         b->n = 0;
         b->bytes = 0;
+        b->frames = 0;
         c->batch = b;
     }
+    b->is_frame[b->n] = frame;
+    b->frames += frame;
     tf_tkfl_hdr_encode(type, (uint32_t)n, c->conn.tx_seq++, b->hdr[b->n]);
     b->payload[b->n++] = tf_msgbuf_ref(payload);
     b->bytes += TF_TKFL_HDR + n;
@@ -209,6 +261,10 @@ static int client_send(ds_client *c, uint16_t type, tf_msgbuf *payload, uint64_t
         }
     }
     return 0;
+}
+
+static int client_send(ds_client *c, uint16_t type, tf_msgbuf *payload, uint64_t now) {
+    return client_queue_msg(c, type, payload, now, false);
 }
 
 static int client_send_bytes(ds_client *c, uint16_t type, const void *p, size_t n,
@@ -228,12 +284,13 @@ static void client_cut(ds_client *c, int code, const char *text) {
     if (!tf_conn_usable(&c->conn))
         return;
     c->dropped = true;
+    snprintf(c->why, sizeof(c->why), "cut off: %s", text);
     /* What was gathered for it is dropped with it, and so are the sequence numbers it
      * took, so that the ERROR follows the last message sent without a gap. */
     if (c->batch) {
         c->conn.tx_seq -= c->batch->n;
         c->conn.msgs_out -= c->batch->n;
-        batch_free(c->batch);
+        batch_discard(c, c->batch);
         c->batch = NULL;
     }
     tf_conn_send_error(&c->conn, code, "%s", text);
@@ -411,6 +468,9 @@ static void client_end(tf_conn *conn, int status, const tf_decode_err *err) {
         return;
     }
     /* The client left, or its socket failed: nothing more can reach it. */
+    if (!c->why[0])
+        snprintf(c->why, sizeof(c->why), "%s", status == 0 ? "closed by the client"
+                                                           : uv_strerror(status));
     if (!c->dropped && tf_conn_usable(conn))
         tf_log(&c->s->d->log, TF_LOG_INFO, TF_LG_FANOUT,
                "client %s left after %" PRIu64 " frames", c->addr, c->frames_sent);
@@ -436,6 +496,24 @@ static void maybe_done(tf_downstream *s) {
         done(d);
 }
 
+/* Every write of the client has completed or been cancelled by now (libuv runs their
+ * callbacks before the close callback), so its accounting is final. */
+static void record_departure(tf_downstream *s, const ds_client *c) {
+    ds_departed *e = &s->departed[s->n_departed++ % DS_DEPARTED];
+    snprintf(e->addr, sizeof(e->addr), "%s", c->addr);
+    snprintf(e->why, sizeof(e->why), "%s", c->why[0] ? c->why : "daemon stopping");
+    e->channel = c->subscribed ? (int)c->channel : -1;
+    e->latest_only = latest_only(c);
+    uint64_t now = uv_hrtime();
+    e->connected_s = now > c->connected_ns ? (double)(now - c->connected_ns) / 1e9 : 0;
+    e->offered = c->frames_offered;
+    e->sent = c->frames_sent;
+    e->dropped = c->frames_dropped;
+    e->refused = c->frames_refused;
+    e->written = c->frames_written;
+    e->unsent = c->frames_unsent;
+}
+
 static void client_closed(tf_conn *conn) {
     ds_client *c = conn->data;
     tf_downstream *s = c->s;
@@ -447,7 +525,10 @@ static void client_closed(tf_conn *conn) {
         c->next->prev = c->prev;
     if (c->counted)
         s->n_counted--;
-    batch_free(c->batch);
+    batch_discard(c, c->batch);
+    c->batch = NULL;
+    if (c->counted)
+        record_departure(s, c);
     free(c);
     maybe_done(s);
 }
@@ -630,6 +711,7 @@ static void fanout(tf_downstream *s, uint32_t channel, uint16_t type, tf_msgbuf 
         /* Definitions that arrived without a change notice still reach it before a frame. */
         if (c->hello && (!c->defs_sent || c->defs_gen != d->generation))
             client_sync_defs(c, now);
+        c->frames_offered += frame;
         if (latest_only(c) && client_queue(c) >= limit) {
             /* A viewer wants the newest frame, not every frame (nor late corrections):
              * skip until it catches up. */
@@ -639,8 +721,10 @@ static void fanout(tf_downstream *s, uint32_t channel, uint16_t type, tf_msgbuf 
             }
             continue;
         }
-        if (client_send(c, type, msg, now) < 0)
-            continue; /* net.c has closed it */
+        if (client_queue_msg(c, type, msg, now, frame) < 0) {
+            c->frames_refused += frame; /* net.c has closed it */
+            continue;
+        }
         if (frame)
             c->frames_sent++;
         else
@@ -724,13 +808,43 @@ cJSON *tf_downstream_status(tf_downstream *s, uint64_t now_ns) {
             cJSON_AddNullToObject(e, "channel");
         cJSON_AddNumberToObject(e, "flags", c->flags);
         cJSON_AddBoolToObject(e, "latest_only", latest_only(c));
+        cJSON_AddNumberToObject(e, "frames_offered", (double)c->frames_offered);
         cJSON_AddNumberToObject(e, "frames_sent", (double)c->frames_sent);
         cJSON_AddNumberToObject(e, "frames_dropped", (double)c->frames_dropped);
+        cJSON_AddNumberToObject(e, "frames_refused", (double)c->frames_refused);
+        cJSON_AddNumberToObject(e, "frames_written", (double)c->frames_written);
+        cJSON_AddNumberToObject(e, "frames_unsent", (double)c->frames_unsent);
         cJSON_AddNumberToObject(e, "patches_sent", (double)c->patches_sent);
         cJSON_AddNumberToObject(e, "queued_bytes", (double)client_pending(c));
         cJSON_AddNumberToObject(e, "connected_s",
                                 now_ns > c->connected_ns ? (double)(now_ns - c->connected_ns) / 1e9
                                                          : 0.0);
+    }
+    /* The clients that left, oldest first, with why and their final accounting. */
+    cJSON_AddNumberToObject(o, "departed_total", (double)s->n_departed);
+    cJSON *gone = cJSON_AddArrayToObject(o, "departed");
+    uint64_t n = s->n_departed < DS_DEPARTED ? s->n_departed : DS_DEPARTED;
+    for (uint64_t i = s->n_departed - n; gone && i < s->n_departed; i++) {
+        const ds_departed *g = &s->departed[i % DS_DEPARTED];
+        cJSON *e = cJSON_CreateObject();
+        if (!e || !cJSON_AddItemToArray(gone, e)) {
+            cJSON_Delete(e);
+            break;
+        }
+        cJSON_AddStringToObject(e, "address", g->addr);
+        cJSON_AddStringToObject(e, "why", g->why);
+        if (g->channel >= 0)
+            cJSON_AddStringToObject(e, "channel", g->channel == 0 ? "live" : "corrected");
+        else
+            cJSON_AddNullToObject(e, "channel");
+        cJSON_AddBoolToObject(e, "latest_only", g->latest_only);
+        cJSON_AddNumberToObject(e, "connected_s", round(g->connected_s * 1000) / 1000);
+        cJSON_AddNumberToObject(e, "frames_offered", (double)g->offered);
+        cJSON_AddNumberToObject(e, "frames_sent", (double)g->sent);
+        cJSON_AddNumberToObject(e, "frames_dropped", (double)g->dropped);
+        cJSON_AddNumberToObject(e, "frames_refused", (double)g->refused);
+        cJSON_AddNumberToObject(e, "frames_written", (double)g->written);
+        cJSON_AddNumberToObject(e, "frames_unsent", (double)g->unsent);
     }
     return o;
 }
