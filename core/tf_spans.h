@@ -72,7 +72,8 @@ typedef enum tf_span_state {
     X(JOB_FAILED, "job_failed")   /* the fill job returned an error */                 \
     X(TOO_LONG, "too_long")       /* longer than the fill accepts */                   \
     X(NO_SOLO, "no_solo")         /* no usable solo take for this body */              \
-    X(NO_CONTEXT, "no_context")   /* the window around it was not in the ring */
+    X(NO_CONTEXT, "no_context")   /* the window around it was not in the ring */       \
+    X(ABANDONED, "abandoned")     /* definitions changed or the daemon stopped first */
 
 typedef enum tf_span_reason {
 #define TF_SPAN_REASON_ENUM(name, text) TF_SPAN_R_##name,

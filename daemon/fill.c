@@ -946,8 +946,8 @@ static void drop_owned(tf_filler *f, tf_span_reason reason, uint64_t now) {
             fs->start_ns = fs->end_ns = now;
             fs->st = FS_DONE;
             snprintf(fs->rep.why, sizeof(fs->rep.why), "%s",
-                     reason == TF_SPAN_R_TRAILING ? "the definitions changed first"
-                                                  : "the daemon stopped first");
+                     f->closing || f->d->stopping ? "the daemon stopped first"
+                                                  : "the definitions changed first");
             finish(f, fs, reason, now);
         }
         if (fs->st == FS_RUNNING) {
@@ -971,7 +971,7 @@ void tf_filler_reset(tf_filler *f, uint64_t now_ns) {
     if (!f)
         return;
     flush(f, now_ns);
-    drop_owned(f, TF_SPAN_R_TRAILING, now_ns);
+    drop_owned(f, TF_SPAN_R_ABANDONED, now_ns);
     for (uint32_t b = 0; b < f->n_bodies; b++)
         body_fill_clear(&f->bodies[b]);
     f->n_bodies = 0;
@@ -1037,7 +1037,7 @@ void tf_filler_close(tf_filler *f, void (*done)(tf_daemon *d)) {
         if (fs->st == FS_RUNNING)
             uv_cancel((uv_req_t *)&fs->work);
     flush(f, now);
-    drop_owned(f, TF_SPAN_R_TRAILING, now);
+    drop_owned(f, TF_SPAN_R_ABANDONED, now);
     for (uint32_t b = 0; b < f->n_bodies; b++)
         body_fill_clear(&f->bodies[b]);
     solo_slots_free(f->solo, f->n_solo);
