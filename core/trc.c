@@ -505,9 +505,11 @@ static int row_error(tf_parse_err *err, int r, long line, const uint8_t *buf, co
     return fail(err, TF_E_SYNTAX, line, off, "field %u is not a number: '%s'", field, ex);
 }
 
-/* Parses one data row into row (n_markers x 3 floats, all NaN on entry). */
+/* Parses one data row into row (n_markers x 3 floats, all NaN on entry); *ret_short is set
+ * when the row ended before the header's last marker. */
 static int parse_row(const trc_layout *lay, const uint8_t *buf, const char *s, const char *e,
-                     long line, float *row, int64_t *ret_frame, tf_parse_err *err) {
+                     long line, float *row, int64_t *ret_frame, bool *ret_short,
+                     tf_parse_err *err) {
     const char *p = s, *tok;
     bool more = true;
     int64_t frame;
@@ -520,6 +522,7 @@ static int parse_row(const trc_layout *lay, const uint8_t *buf, const char *s, c
     /* Time: checked as a number (or blank), not kept; the take's clock is DataRate. */
     if (more && (r = time_field(&p, e, &more, &tok)) < 0)
         return row_error(err, r, line, buf, tok, e, field);
+    *ret_short = true;
     for (uint32_t m = 0; more && m < lay->n_markers; m++) {
         float xyz[3];
         bool visible = true;
@@ -537,7 +540,11 @@ static int parse_row(const trc_layout *lay, const uint8_t *buf, const char *s, c
          * already holds NaN there. */
         if (visible)
             memcpy(row + (size_t)m * 3, xyz, sizeof(xyz));
+        if (m + 1 == lay->n_markers && field == 2 + 3 * lay->n_markers)
+            *ret_short = false;
     }
+    if (lay->n_markers == 0)
+        *ret_short = false;
     while (more) {
         field++;
         if ((r = coord_field(&p, e, &more, &v, &kind, &tok)) < 0)
@@ -787,10 +794,20 @@ int tf_trc_read(tf_take *ret, const uint8_t *buf, size_t len, const char *stem,
         if (is_blank(s, e))
             continue;
         int64_t frame = 0;
-        r = parse_row(&lay, buf, s, e, data.no, t.xyz + row * row_len, &frame, err);
+        bool short_row = false;
+        r = parse_row(&lay, buf, s, e, data.no, t.xyz + row * row_len, &frame, &short_row, err);
         if (r < 0) {
             tf_take_done(&t);
             return r;
+        }
+        /* EVaRT leaves trailing markers out of a row, so a short row is fine; but a short
+         * last row with no line end is a file cut off in the middle of that row, and its
+         * last number may be cut too. */
+        if (short_row && data.p == data.end && e == data.end) {
+            tf_take_done(&t);
+            return fail(err, TF_E_TRUNCATED, data.no, (long)(e - base),
+                        "the input ends inside this row, before its last marker: the file "
+                        "is cut off");
         }
         if (row == 0) {
             if (frame < INT32_MIN || frame > INT32_MAX) {

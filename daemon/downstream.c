@@ -62,6 +62,7 @@ typedef struct ds_client {
     uint64_t frames_offered, frames_sent, frames_dropped, frames_refused;
     uint64_t frames_written, frames_unsent, patches_sent;
     char why[160];         /* why it left, once it is leaving */
+    size_t batch_mem;      /* bytes of the batches libuv still holds for it */
     uint32_t channel, flags;
     uint32_t defs_gen;     /* generation of the definitions it was last sent */
     bool counted;          /* holds one of max_clients (refused clients do not) */
@@ -121,6 +122,13 @@ static void batch_free(ds_batch *b) {
     free(b);
 }
 
+/* The socket failed under a write: the peer is gone (reset, broken pipe). */
+static void client_lost(ds_client *c, int status) {
+    if (!c->why[0])
+        snprintf(c->why, sizeof(c->why), "write failed: %s", uv_strerror(status));
+    tf_conn_close(&c->conn);
+}
+
 /* A batch that will never reach the kernel: its frames are unsent. */
 static void batch_discard(ds_client *c, ds_batch *b) {
     if (!b)
@@ -133,6 +141,7 @@ static void batch_written(uv_write_t *req, int status) {
     ds_batch *b = (ds_batch *)req;
     tf_conn *conn = req->handle->data;
     ds_client *c = conn->data;
+    c->batch_mem -= sizeof(*b);
     if (status == 0)
         c->frames_written += b->frames;
     else
@@ -140,7 +149,7 @@ static void batch_written(uv_write_t *req, int status) {
     batch_free(b);
     /* A failed write means the peer is gone: nothing later can reach it either. */
     if (status < 0 && status != UV_ECANCELED)
-        tf_conn_close(conn);
+        client_lost(c, status);
 }
 
 /* Hands the client's gathered messages to libuv as one write (libuv tries it at once). */
@@ -168,7 +177,7 @@ static void client_flush(ds_client *c) {
         r = 0;
     if (r < 0) {
         batch_discard(c, b);
-        tf_conn_close(&c->conn);
+        client_lost(c, r);
         return;
     }
     /* The frames the try wrote whole are written; the rest go with the request. */
@@ -196,9 +205,11 @@ static void client_flush(ds_client *c) {
     r = uv_write(&b->req, (uv_stream_t *)&c->conn.tcp, bufs + first, nb - first,
                  batch_written);
     if (r < 0) {
-        batch_free(b);
-        tf_conn_close(&c->conn);
+        batch_discard(c, b);
+        client_lost(c, r);
+        return;
     }
+    c->batch_mem += sizeof(*b);
 }
 
 static void flush_all(tf_downstream *s) {
@@ -214,14 +225,18 @@ static void flush_all(tf_downstream *s) {
 static void on_flush_prepare(uv_prepare_t *h) { flush_all(h->data); }
 static void on_flush_check(uv_check_t *h) { flush_all(h->data); }
 
-/* Bytes the kernel would not take yet, queued in libuv: what queue_limit bounds. What is
+/* What queue_limit bounds: the bytes the kernel would not take yet, queued in libuv, and
+ * the batch structs that hold them (a slow reader at 120 Hz has one small batch per frame,
+ * so counting payload bytes alone would let it hold several times the limit). What is
  * gathered for this loop turn is not counted; a batch is at most DS_BATCH_MAX messages and
  * goes out at the end of the turn (one upstream read can hold a long burst of frames). */
-static size_t client_queue(const ds_client *c) { return tf_conn_queue(&c->conn); }
+static size_t client_queue(const ds_client *c) {
+    return tf_conn_queue(&c->conn) + c->batch_mem;
+}
 
 /* Everything not taken yet, for status. */
 static size_t client_pending(const ds_client *c) {
-    return tf_conn_queue(&c->conn) + (c->batch ? c->batch->bytes : 0);
+    return client_queue(c) + (c->batch ? c->batch->bytes : 0);
 }
 
 /* Queues one message (payload NULL = empty) behind the ones already gathered, and notes the

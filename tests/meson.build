@@ -42,7 +42,7 @@ subdir('fuzz')
 python = find_program('python3', required : false)
 if python.found()
   integration_tests = ['replay_record', 'fill_eval', 'daemon_ingest', 'daemon_fanout',
-    'daemon_control', 'daemon_systemd', 'daemon_fill']
+    'daemon_control', 'daemon_systemd', 'daemon_fill', 'faults', 'soak']
   foreach name : integration_tests
     test(name, python, args : [meson.current_source_dir() / 'integration' / 'test_' + name + '.py'],
       suite : 'integration', env : test_env, timeout : 300, is_parallel : false,

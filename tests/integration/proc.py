@@ -6,13 +6,20 @@ whatever way the case ended, and run a test file's cases with one report format.
         on the command line (or all) and prints "ok NAME (T s[; note])", "ok NAME # SKIP why"
         or "FAIL NAME: why" (traceback on stderr) for each
     main(cases, tmp, cleanup, binaries, after=None): the `if __name__ == "__main__"` body
-    guarded(run, cleanup): sys.exit(run()) that still runs cleanup on a SIGTERM"""
+    guarded(run, cleanup): sys.exit(run()) that still runs cleanup on a SIGTERM
+
+TF_DAEMON_WRAPPER: when set (for example "valgrind --error-exitcode=99 --leak-check=full
+--log-file=DIR/vg.%p"), every takefilld that Procs.spawn starts runs under that command, and
+each case ends by checking the wrapper's log of every daemon it started (see
+check_wrapped)."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import select
+import shlex
 import shutil
 import signal
 import socket
@@ -32,13 +39,20 @@ class Procs:
         self.socks: list[socket.socket] = []
 
     def spawn(self, cmd: list[str], name: str, env: dict | None = None) -> subprocess.Popen:
-        """cmd with stdout piped and stderr in TMP/name.err; env replaces the environment."""
+        """cmd with stdout piped and stderr in TMP/name.err; env replaces the environment.
+        A takefilld runs under TF_DAEMON_WRAPPER when that is set."""
+        wrapper = shlex.split(os.environ.get("TF_DAEMON_WRAPPER", ""))
+        wrap = bool(wrapper) and is_daemon(cmd[0])
         err = open(os.path.join(self.tmp, name + ".err"), "wb")
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err,
-                             stdin=subprocess.DEVNULL, env=env)
+        p = subprocess.Popen(wrapper + cmd if wrap else cmd, stdout=subprocess.PIPE,
+                             stderr=err, stdin=subprocess.DEVNULL, env=env)
         p.err_path = err.name  # type: ignore[attr-defined]
         p.name = name  # type: ignore[attr-defined]
         err.close()
+        if wrap:
+            # The wrapper execs nothing else, so its %p is the pid Popen knows.
+            p.wrap_log = wrapper_log(wrapper, p)  # type: ignore[attr-defined]
+            WRAPPED.append(p)
         self.procs.append(p)
         return p
 
@@ -48,6 +62,10 @@ class Procs:
                 self.socks.pop().close()
             except OSError:
                 pass
+        for p in self.procs:
+            if p in WRAPPED:
+                # SIGKILL would cut valgrind off before its leak report.
+                stop_wrapped(p)
         while self.procs:
             kill(self.procs.pop())
 
@@ -179,11 +197,124 @@ class Daemon:
         """SIGTERM: an orderly stop, exit 0, and nothing from the sanitizers."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
-        rc = wait_exit(self.proc, 10, "takefilld after SIGTERM")
+        wrapped = self.proc in WRAPPED
+        rc = wait_exit(self.proc, 60 if wrapped else 10, "takefilld after SIGTERM")
         err = stderr_of(self.proc)
+        if wrapped:
+            WRAPPED.remove(self.proc)
+            why = wrapped_problems(self.proc)
+            assert why is None, why
         assert rc == 0, f"takefilld exit {rc}: {err[-2000:]}"
         for bad in ("runtime error", "AddressSanitizer", "LeakSanitizer"):
             assert bad not in err, f"takefilld: {bad}: {err[-3000:]}"
+
+# ---------------------------------------------------------------- the daemon wrapper
+# The takefilld processes started under TF_DAEMON_WRAPPER whose report is not checked yet:
+# check_wrapped forgets each one once it exited and its report was read.
+WRAPPED: list[subprocess.Popen] = []
+# Starts of a valgrind error report (the first line after "==PID== " of each kind valgrind
+# prints), used when the process was killed before it could print its ERROR SUMMARY.
+_VG_ERROR = re.compile(r"^==\d+== (Invalid (read|write|free)|Mismatched free|Conditional jump"
+                       r"|Use of uninitialised|Syscall param|Source and destination overlap"
+                       r"|Argument '[^']*' of function|Process terminating with default action"
+                       r"|\d[\d,]* bytes in [\d,]+ blocks are (definitely|indirectly) lost)",
+                       re.M)
+
+
+def is_daemon(exe: str) -> bool:
+    """True when exe is the takefilld of $TAKEFILLD (or, without it, named takefilld)."""
+    want = os.environ.get("TAKEFILLD", "")
+    if want:
+        return os.path.realpath(exe) == os.path.realpath(want)
+    return os.path.basename(exe) == "takefilld"
+
+
+def wrapper_log(wrapper: list[str], p: subprocess.Popen) -> str:
+    """Where the wrapper writes its report for p: its --log-file with %p replaced by p's pid,
+    or p's stderr file when the wrapper has no --log-file."""
+    for a in wrapper:
+        if a.startswith("--log-file="):
+            return a[len("--log-file="):].replace("%p", str(p.pid))
+    return p.err_path  # type: ignore[attr-defined]
+
+
+def wrapped_problems(p: subprocess.Popen, partial: bool = False) -> str | None:
+    """None when p's valgrind report is clean: ERROR SUMMARY 0 and nothing definitely or
+    indirectly lost; otherwise why not, with an excerpt of the report. partial: p is still
+    running, so only the error reports written so far are looked at."""
+    path = p.wrap_log  # type: ignore[attr-defined]
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8", "replace")
+    except OSError as e:
+        return f"{p.name}: no valgrind log {path}: {e}"  # type: ignore[attr-defined]
+    why = []
+    m = re.search(r"ERROR SUMMARY: ([\d,]+) errors", text)
+    if m and m.group(1) != "0":
+        why.append(f"{m.group(1)} errors")
+    for kind in ("definitely", "indirectly"):
+        lost = re.search(kind + r" lost: ([\d,]+) bytes", text)
+        if lost and lost.group(1) != "0":
+            why.append(f"{lost.group(1)} bytes {kind} lost")
+    first = _VG_ERROR.search(text)
+    if not m and first:
+        # Still running, or killed before its summary: the reports so far still count.
+        why.append("errors reported while it was running" if partial else
+                   "errors reported before it was killed")
+    if not why:
+        return None
+    start = first.start() if first else max(0, len(text) - 4000)
+    excerpt = text[start:start + 6000]
+    return f"{p.name} (pid {p.pid}) under valgrind: {', '.join(why)}; " \
+           f"log {path}:\n{excerpt}"  # type: ignore[attr-defined]
+
+
+def stop_wrapped(p: subprocess.Popen, timeout: float = 60.0) -> str | None:
+    """SIGTERM to a wrapped daemon still running, so that valgrind writes its leak report
+    as the daemon exits; None once it exited, why not when it did not within timeout (it
+    is then killed and its report so far is all there is)."""
+    if p.poll() is not None:
+        return None
+    try:
+        p.send_signal(signal.SIGCONT)  # a stopped process would not see the SIGTERM
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=timeout)
+    except ProcessLookupError:
+        pass
+    except subprocess.TimeoutExpired:
+        kill(p)
+        return f"{p.name} (pid {p.pid}) under valgrind did not stop within {timeout:.0f} s " \
+               f"of SIGTERM"  # type: ignore[attr-defined]
+    return None
+
+
+def check_wrapped(final: bool) -> tuple[list[str], bool]:
+    """The problems in the wrapper logs of the daemons started since the last check, and
+    whether any is new (not already reported while its daemon ran). One that exited is
+    checked in full (errors and leaks) and forgotten. One still running is checked for the
+    errors reported so far and kept for the next check, since a test file may share a daemon
+    between cases; with final (after the case's cleanup) it is stopped first, then checked
+    in full."""
+    out = []
+    new = False
+    for p in list(WRAPPED):
+        if final:
+            why = stop_wrapped(p)
+            if why:
+                out.append(why)
+                new = True
+        if p.poll() is None:
+            why = wrapped_problems(p, partial=True)
+        else:
+            WRAPPED.remove(p)
+            why = wrapped_problems(p)
+        if why:
+            out.append(why)
+            # A daemon whose errors already failed a case fails no other one.
+            new = new or not getattr(p, "wrap_told", False)
+            p.wrap_told = True  # type: ignore[attr-defined]
+    return out, new
+
 
 # ---------------------------------------------------------------- the case runner
 class Skip(Exception):
@@ -215,10 +346,21 @@ def run_case(name: str, fn: Callable[[], str | None],
         print(f"ok {name} # SKIP {e}")
     except Exception as e:  # noqa: BLE001 - every failure is reported, then the next case
         detail = str(e) or type(e).__name__
-        print(f"FAIL {name}: {detail[:2000]}")
+        # A case that failed for another reason still shows what valgrind saw.
+        wrapped, _ = check_wrapped(final=False)
+        limit = 2000
+        if wrapped:
+            detail += "\n" + "\n".join(wrapped)
+            limit = 12000
+        print(f"FAIL {name}: {detail[:limit]}")
         traceback.print_exc(file=sys.stderr)
         return False
     else:
+        wrapped, new = check_wrapped(final=False)
+        if wrapped:
+            print(f"FAIL {name} (valgrind): " + "\n".join(wrapped)[:12000])
+            if new:
+                return False
         note = f"; {note}" if isinstance(note, str) and note else ""
         print(f"ok {name} ({time.monotonic() - t0:.1f} s{note})")
     finally:
@@ -226,9 +368,21 @@ def run_case(name: str, fn: Callable[[], str | None],
     return True
 
 
+def report_wrapped(name: str) -> bool:
+    """Stops and checks the wrapped daemons left (see check_wrapped); prints "FAIL NAME
+    (valgrind): ..." and returns False when any report is not clean."""
+    wrapped, new = check_wrapped(final=True)
+    if wrapped:
+        print(f"FAIL {name} (valgrind): " + "\n".join(wrapped)[:12000])
+        sys.stdout.flush()
+    return not new
+
+
 def finish(tmp: str, failed: int) -> int:
     """Removes tmp after a clean run, keeps it (and says where) after a failure; the exit
-    status."""
+    status. A daemon still under the wrapper is stopped and its report checked first."""
+    if not report_wrapped("daemons left at the end"):
+        failed += 1
     if not failed:
         shutil.rmtree(tmp, ignore_errors=True)
         return 0
@@ -254,6 +408,9 @@ def run_cases(cases: list[tuple[str, Callable[[], str | None]]], tmp: str,
                 failed += 1
         finally:
             cleanup()
+        # The daemons the cleanup stopped have their leak reports now.
+        if not report_wrapped(name):
+            failed += 1
     return finish(tmp, failed)
 
 

@@ -829,7 +829,9 @@ static void test_header_frame_count_ignored(void **state) {
 }
 
 /* Prefixes of a real file (in exactly sized blocks) read or fail cleanly, with a line
- * number inside the file on failure; prefixes that end inside the rows read. */
+ * number inside the file on failure; past the header, a prefix that ends at a line end
+ * reads, and one cut inside a row is refused as cut off (or as a cut number) on its last
+ * line, never read as a row with markers missing. */
 static void test_truncated_files_never_crash(void **state) {
     (void)state;
     blob b;
@@ -850,12 +852,13 @@ static void test_truncated_files_never_crash(void **state) {
         long last = 1;
         for (size_t i = 0; i < n; i++)
             last += c.data[i] == '\n';
+        bool at_line_end = n > 0 && c.data[n - 1] == '\n';
         if (n > header && r == 0) {
             assert_true(t.n_frames >= 1 && t.n_markers == 44);
             tf_take_done(&t);
         } else if (n > header) {
-            /* Only a cut inside a number ("-" alone, "1e") can fail, on the last line. */
-            assert_int_equal(r, TF_E_SYNTAX);
+            assert_false(at_line_end);
+            assert_true(r == TF_E_TRUNCATED || r == TF_E_SYNTAX);
             assert_int_equal(err.line, last);
         } else if (r != 0) {
             assert_true(err.line >= 1 && err.line <= lines + 1);
