@@ -7,6 +7,8 @@
 #include <setjmp.h>
 #include <cmocka.h>
 
+#include "tf_testfiles.h"
+
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -75,45 +77,6 @@ static double rmse(const float *fill, const tf_take *truth, uint32_t m, uint32_t
             s += d * d;
         }
     return sqrt(s / (double)(t2 - t1 + 1));
-}
-
-typedef struct blob {
-    uint8_t *data;
-    size_t len;
-} blob;
-
-/* Reads a file into an exactly sized heap block; false when absent. */
-static bool load_path(const char *path, blob *ret) {
-    FILE *f = fopen(path, "rb");
-    if (!f)
-        return false;
-    assert_int_equal(fseek(f, 0, SEEK_END), 0);
-    long n = ftell(f);
-    assert_true(n >= 0);
-    assert_int_equal(fseek(f, 0, SEEK_SET), 0);
-    ret->data = malloc(n ? (size_t)n : 1);
-    assert_non_null(ret->data);
-    ret->len = fread(ret->data, 1, (size_t)n, f);
-    assert_int_equal(ret->len, (size_t)n);
-    fclose(f);
-    return true;
-}
-
-static bool load_take(const char *env, const char *name, tf_take *ret) {
-    const char *dir = getenv(env);
-    if (!dir)
-        return false;
-    char path[4096];
-    snprintf(path, sizeof(path), "%s/%s", dir, name);
-    blob b;
-    if (!load_path(path, &b))
-        return false;
-    tf_parse_err err;
-    tf_take_init(ret);
-    int r = tf_take_read(ret, b.data, b.len, path, &err);
-    free(b.data);
-    assert_int_equal(r, 0);
-    return true;
 }
 
 static const tf_fill_method base_methods[] = {TF_FILL_LINEAR, TF_FILL_SPLINE, TF_FILL_RIGID,

@@ -7,6 +7,8 @@
 #include <setjmp.h>
 #include <cmocka.h>
 
+#include "tf_testfiles.h"
+
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -26,31 +28,6 @@ static uint32_t rng_next(void) {
     return rng_state >> 8;
 }
 
-/* Reads dir/name (dir from the environment variable env) into t; false when the variable
- * or the file is absent. */
-static bool load_take(const char *env, const char *name, tf_take *t) {
-    const char *dir = getenv(env);
-    if (!dir)
-        return false;
-    char path[1024];
-    snprintf(path, sizeof(path), "%s/%s", dir, name);
-    FILE *f = fopen(path, "rb");
-    if (!f)
-        return false;
-    fseek(f, 0, SEEK_END);
-    long len = ftell(f);
-    fseek(f, 0, SEEK_SET);
-    uint8_t *buf = malloc(len > 0 ? (size_t)len : 1);
-    assert_non_null(buf);
-    assert_int_equal(fread(buf, 1, (size_t)len, f), (size_t)len);
-    fclose(f);
-    tf_parse_err err;
-    tf_take_init(t);
-    int rc = tf_take_read(t, buf, (size_t)len, path, &err);
-    free(buf);
-    assert_int_equal(rc, 0);
-    return true;
-}
 
 static long find_marker(const tf_take *t, const char *name) {
     long i = tf_take_find(t, name);

@@ -8,6 +8,8 @@
 #include <setjmp.h>
 #include <cmocka.h>
 
+#include "tf_testfiles.h"
+
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -419,35 +421,6 @@ static void test_auto_uses_solo(void **state) {
 
 /* ---- real pairs ---- */
 
-typedef struct blob {
-    uint8_t *data;
-    size_t len;
-} blob;
-
-static bool load_take(const char *env, const char *name, tf_take *ret) {
-    const char *dir = getenv(env);
-    if (!dir)
-        return false;
-    char path[4096];
-    snprintf(path, sizeof(path), "%s/%s", dir, name);
-    FILE *f = fopen(path, "rb");
-    if (!f)
-        return false;
-    assert_int_equal(fseek(f, 0, SEEK_END), 0);
-    long n = ftell(f);
-    assert_true(n > 0);
-    assert_int_equal(fseek(f, 0, SEEK_SET), 0);
-    blob b = {malloc((size_t)n), (size_t)n};
-    assert_non_null(b.data);
-    assert_int_equal(fread(b.data, 1, b.len, f), b.len);
-    fclose(f);
-    tf_parse_err err;
-    tf_take_init(ret);
-    int r = tf_take_read(ret, b.data, b.len, path, &err);
-    free(b.data);
-    assert_int_equal(r, 0);
-    return true;
-}
 
 static uint32_t lcg_state;
 static uint32_t next_rand(void) {

@@ -6,6 +6,8 @@
 #include <stdint.h>
 #include <setjmp.h>
 #include <cmocka.h>
+
+#include "tf_testfiles.h"
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -494,39 +496,11 @@ static void test_window_matches_fill_window(void **state) {
 
 /* ---- replays of real takes ---- */
 
-static bool load_file(const char *name, uint8_t **ret, size_t *ret_len) {
-    const char *dir = getenv("TF_TESTDATA");
-    if (!dir)
-        return false;
-    char path[4096];
-    snprintf(path, sizeof(path), "%s/%s", dir, name);
-    FILE *f = fopen(path, "rb");
-    if (!f)
-        return false;
-    assert_int_equal(fseek(f, 0, SEEK_END), 0);
-    long n = ftell(f);
-    assert_true(n >= 0);
-    assert_int_equal(fseek(f, 0, SEEK_SET), 0);
-    uint8_t *b = malloc(n ? (size_t)n : 1);
-    assert_non_null(b);
-    assert_int_equal(fread(b, 1, (size_t)n, f), (size_t)n);
-    fclose(f);
-    *ret = b;
-    *ret_len = (size_t)n;
-    return true;
-}
-
 static void read_take(const char *name, tf_take *t) {
-    uint8_t *b;
-    size_t n;
-    if (!load_file(name, &b, &n)) {
+    if (!load_take("TF_TESTDATA", name, t)) {
         print_message("%s not found under $TF_TESTDATA\n", name);
         fail();
     }
-    tf_parse_err err;
-    tf_take_init(t);
-    assert_int_equal(tf_trc_read(t, b, n, "replay", &err), 0);
-    free(b);
 }
 
 /* Pushes every row of a one-body take through a ring of `cap` and a detector, draining the

@@ -6,6 +6,8 @@
 #include <stdint.h>
 #include <setjmp.h>
 #include <cmocka.h>
+
+#include "tf_testfiles.h"
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -16,38 +18,6 @@
 #include "tf_take.h"
 
 /* ---- helpers ---- */
-
-typedef struct blob {
-    uint8_t *data;
-    size_t len;
-} blob;
-
-/* Reads dir/name into an exactly sized heap block (so ASan sees any read past the end);
- * false when the file is absent. */
-static bool load_path(const char *path, blob *ret) {
-    FILE *f = fopen(path, "rb");
-    if (!f)
-        return false;
-    assert_int_equal(fseek(f, 0, SEEK_END), 0);
-    long n = ftell(f);
-    assert_true(n >= 0);
-    assert_int_equal(fseek(f, 0, SEEK_SET), 0);
-    ret->data = malloc(n ? (size_t)n : 1);
-    assert_non_null(ret->data);
-    ret->len = fread(ret->data, 1, (size_t)n, f);
-    assert_int_equal(ret->len, (size_t)n);
-    fclose(f);
-    return true;
-}
-
-static bool load(const char *env, const char *name, blob *ret) {
-    const char *dir = getenv(env);
-    if (!dir)
-        return false;
-    char path[4096];
-    snprintf(path, sizeof(path), "%s/%s", dir, name);
-    return load_path(path, ret);
-}
 
 static void load_testdata(const char *name, blob *ret) {
     if (!load("TF_TESTDATA", name, ret)) {
