@@ -165,6 +165,24 @@ static inline double range_dist(double v, double lo, double hi) {
     return v < lo ? lo - v : (v > hi ? v - hi : 0.0);
 }
 
+/* Per block of blk samples of x (n in all, nb blocks, the last one maybe short): the mean,
+ * the smallest and the largest value. */
+static void block_stats(const double *x, size_t n, size_t blk, size_t nb, double *mean,
+                        double *lo, double *hi) {
+    for (size_t k = 0; k < nb; k++) {
+        size_t s = k * blk, e = s + blk < n ? s + blk : n;
+        double sum = 0.0, mn = x[s], mx = x[s];
+        for (size_t i = s; i < e; i++) {
+            sum += x[i];
+            mn = x[i] < mn ? x[i] : mn;
+            mx = x[i] > mx ? x[i] : mx;
+        }
+        mean[k] = sum / (double)(e - s);
+        lo[k] = mn;
+        hi[k] = mx;
+    }
+}
+
 static int pruned_dtw(fdtw *w, const double *a, size_t n, const double *b, size_t m,
                       tf_dtw_pair *path, size_t path_cap, tf_dtw_result *ret) {
     /* Longer blocks for very long series keep the coarse pass and the tables small. */
@@ -193,30 +211,8 @@ static int pruned_dtw(fdtw *w, const double *a, size_t n, const double *b, size_
     double *rtab = w->tab, *ctab = w->tab + N * M;
 
     /* Block means for the coarse path, block ranges for the bound. */
-    for (size_t I = 0; I < N; I++) {
-        size_t s = I * blk, e = s + blk < n ? s + blk : n;
-        double sum = 0.0, lo = a[s], hi = a[s];
-        for (size_t i = s; i < e; i++) {
-            sum += a[i];
-            lo = a[i] < lo ? a[i] : lo;
-            hi = a[i] > hi ? a[i] : hi;
-        }
-        ca[I] = sum / (double)(e - s);
-        amin[I] = lo;
-        amax[I] = hi;
-    }
-    for (size_t J = 0; J < M; J++) {
-        size_t s = J * blk, e = s + blk < m ? s + blk : m;
-        double sum = 0.0, lo = b[s], hi = b[s];
-        for (size_t j = s; j < e; j++) {
-            sum += b[j];
-            lo = b[j] < lo ? b[j] : lo;
-            hi = b[j] > hi ? b[j] : hi;
-        }
-        cb[J] = sum / (double)(e - s);
-        bmin[J] = lo;
-        bmax[J] = hi;
-    }
+    block_stats(a, n, blk, N, ca, amin, amax);
+    block_stats(b, m, blk, M, cb, bmin, bmax);
 
     /* 1. The upper bound. */
     tf_dtw_result cr;
