@@ -183,6 +183,26 @@ static void block_stats(const double *x, size_t n, size_t blk, size_t nb, double
     }
 }
 
+/* The lower-bound table of one series x (n samples) against the other's nb block ranges
+ * [lo, hi]: for each row i, R[J] = the least cost of any path from (i, block J) to the end
+ * counting only the distance to the ranges; the row of each block start i = k blk is kept
+ * in tab[k nb ..]. R has nb + 1 entries (scratch). */
+static void bound_table(const double *x, size_t n, const double *lo, const double *hi, size_t nb,
+                        size_t blk, double *R, double *tab) {
+    for (size_t J = 0; J < nb; J++)
+        R[J] = 0.0;
+    R[nb] = INFINITY;
+    for (size_t i = n; i-- > 0;) {
+        double xi = x[i];
+        for (size_t J = nb; J-- > 0;) {
+            double t = range_dist(xi, lo[J], hi[J]) + R[J];
+            R[J] = t < R[J + 1] ? t : R[J + 1];
+        }
+        if (i % blk == 0)
+            memcpy(tab + (i / blk) * nb, R, nb * sizeof(double));
+    }
+}
+
 static int pruned_dtw(fdtw *w, const double *a, size_t n, const double *b, size_t m,
                       tf_dtw_pair *path, size_t path_cap, tf_dtw_result *ret) {
     /* Longer blocks for very long series keep the coarse pass and the tables small. */
@@ -269,30 +289,8 @@ static int pruned_dtw(fdtw *w, const double *a, size_t n, const double *b, size_
     /* 2. The bound tables: rtab[k M + J] = B(k blk, J) as above, and ctab[k N + I] the
      * same bound with the roles of rows and columns swapped (every later column holds a
      * path cell too); a cell's bound is the larger of the two. */
-    for (size_t J = 0; J < M; J++)
-        R[J] = 0.0;
-    R[M] = INFINITY;
-    for (size_t i = n; i-- > 0;) {
-        double ai = a[i];
-        for (size_t J = M; J-- > 0;) {
-            double t = range_dist(ai, bmin[J], bmax[J]) + R[J];
-            R[J] = t < R[J + 1] ? t : R[J + 1];
-        }
-        if (i % blk == 0)
-            memcpy(rtab + (i / blk) * M, R, M * sizeof(double));
-    }
-    for (size_t I = 0; I < N; I++)
-        R2[I] = 0.0;
-    R2[N] = INFINITY;
-    for (size_t j = m; j-- > 0;) {
-        double bj = b[j];
-        for (size_t I = N; I-- > 0;) {
-            double t = range_dist(bj, amin[I], amax[I]) + R2[I];
-            R2[I] = t < R2[I + 1] ? t : R2[I + 1];
-        }
-        if (j % blk == 0)
-            memcpy(ctab + (j / blk) * N, R2, N * sizeof(double));
-    }
+    bound_table(a, n, bmin, bmax, M, blk, R, rtab);
+    bound_table(b, m, amin, amax, N, blk, R2, ctab);
 
     /* 3. The pruned pass with back-pointers. */
     for (size_t k = 0; k < 2 * (m + 1); k++)

@@ -47,6 +47,7 @@ typedef struct solo_slot {
     char error[240];
 } solo_slot;
 
+/* FS_DONE is final: FILLED or RELEASED_UNFILLED (finish() is the one place that sets it). */
 typedef enum { FS_CONTEXT, FS_QUEUED, FS_RUNNING, FS_DONE } fs_state;
 
 /* A closed span, owned from its close until its last frame has left on the corrected
@@ -59,7 +60,6 @@ typedef struct fspan {
     uint64_t hist;               /* its history record index */
     fs_state st;
     bool orphan;                 /* the definitions changed while its job ran */
-    bool final;                  /* FILLED or RELEASED_UNFILLED */
     bool filled;                 /* the fill succeeded: xyz holds it */
     bool delivered;              /* delay_ms recorded */
     tf_fill_method method;
@@ -440,7 +440,7 @@ static uint64_t hold_from(tf_filler *f) {
         f->hold_dirty = false;
         f->hold_min = UINT64_MAX;
         for (const fspan *fs = f->owned; fs; fs = fs->next)
-            if (!fs->final && fs->span.t1 < f->hold_min)
+            if (fs->st != FS_DONE && fs->span.t1 < f->hold_min)
                 f->hold_min = fs->span.t1;
     }
     return f->hold_min < h ? f->hold_min : h;
@@ -519,7 +519,6 @@ static void finish(tf_filler *f, fspan *fs, tf_span_reason reason, uint64_t now)
     tf_daemon *d = f->d;
     tf_spans *sp = d->bodies[fs->body].spans;
     fs->st = FS_DONE;
-    fs->final = true;
     f->n_final++;
     f->hold_dirty = true;
     if (fs->span.t2 < f->final_min_t2)
@@ -549,6 +548,11 @@ static int take_window(tf_filler *f, fspan *fs) {
     if (r == 0)
         fs->from = from;
     return r;
+}
+
+/* The row whose arrival completes the span's context after t2. */
+static uint64_t ready_seq(const fspan *fs) {
+    return fs->span.t2 + tf_span_context_after(&fs->span, fs->p.k, fs->p.context_max);
 }
 
 static tf_fill_job job_of(fspan *fs) {
@@ -628,7 +632,6 @@ static void start_jobs(tf_filler *f, uint64_t now) {
         if (take_window(f, fs) < 0) {
             /* Waited so long for a worker that the ring dropped its window. */
             fs->start_ns = fs->end_ns = now;
-            fs->st = FS_DONE;
             snprintf(fs->rep.why, sizeof(fs->rep.why), "the window left the ring before a worker was free");
             finish(f, fs, TF_SPAN_R_NO_CONTEXT, now);
             continue;
@@ -638,7 +641,6 @@ static void start_jobs(tf_filler *f, uint64_t now) {
         if (uv_queue_work(f->d->loop, &fs->work, work_cb, after_work) < 0) {
             tf_take_done(&fs->window);
             fs->start_ns = fs->end_ns = now;
-            fs->st = FS_DONE;
             finish(f, fs, TF_SPAN_R_JOB_FAILED, now);
             continue;
         }
@@ -689,7 +691,6 @@ static void dispatch(tf_filler *f, fspan *fs, uint64_t now) {
         bool need = tf_fill_method_needs_solo(fs->method);
         if (bf->mode == BODY_OFF || (need && bf->mode != BODY_SOLO)) {
             fs->start_ns = fs->end_ns = now;
-            fs->st = FS_DONE;
             snprintf(fs->rep.why, sizeof(fs->rep.why), "%s",
                      bf->mode == BODY_OFF ? bf->reason : "the method needs a solo take");
             finish(f, fs, TF_SPAN_R_NO_SOLO, now);
@@ -707,7 +708,6 @@ static void dispatch(tf_filler *f, fspan *fs, uint64_t now) {
     if (!fs->xyz || (fs->solo && !fs->b_map)) {
         fs->start_ns = fs->end_ns = now;
         fs->code = TF_E_NOMEM;
-        fs->st = FS_DONE;
         finish(f, fs, TF_SPAN_R_JOB_FAILED, now);
         return;
     }
@@ -715,7 +715,6 @@ static void dispatch(tf_filler *f, fspan *fs, uint64_t now) {
         /* A spline over a few dozen rows: microseconds, cheaper than a thread hop. */
         if (take_window(f, fs) < 0) {
             fs->start_ns = fs->end_ns = now;
-            fs->st = FS_DONE;
             finish(f, fs, TF_SPAN_R_NO_CONTEXT, now);
             return;
         }
@@ -724,7 +723,6 @@ static void dispatch(tf_filler *f, fspan *fs, uint64_t now) {
         fs->code = tf_fill(fs->method, &job, fs->xyz, &fs->rep);
         fs->end_ns = uv_hrtime();
         f->spline_done++;
-        fs->st = FS_DONE;
         land(f, fs, fs->end_ns);
         return;
     }
@@ -778,7 +776,7 @@ void tf_filler_on_span(tf_filler *f, uint32_t body, const tf_span *s, uint64_t h
     f->n_owned++;
     if (!f->hold_dirty && fs->span.t1 < f->hold_min)
         f->hold_min = fs->span.t1;
-    uint64_t ready = fs->span.t2 + tf_span_context_after(&fs->span, fs->p.k, fs->p.context_max);
+    uint64_t ready = ready_seq(fs);
     if (tf_ring_newest_seq(ring) >= ready)
         dispatch(f, fs, now_ns);
     else if (ready < f->ready_min)
@@ -794,13 +792,13 @@ static void collect(tf_filler *f) {
     f->final_min_t2 = UINT64_MAX;
     for (fspan **pp = &f->owned; *pp;) {
         fspan *fs = *pp;
-        if (fs->final && released(f, fs->span.t2)) {
+        if (fs->st == FS_DONE && released(f, fs->span.t2)) {
             *pp = fs->next;
             f->n_owned--;
             f->n_final--;
             fspan_free(fs);
         } else {
-            if (fs->final && fs->span.t2 < f->final_min_t2)
+            if (fs->st == FS_DONE && fs->span.t2 < f->final_min_t2)
                 f->final_min_t2 = fs->span.t2;
             pp = &fs->next;
         }
@@ -852,7 +850,7 @@ static void send_corrected(tf_filler *f, const tf_release_item *it, uint64_t now
     tf_msgbuf_unref(buf);
     /* Spans whose last frame this was have been delivered. */
     for (fspan *fs = f->n_final ? f->owned : NULL; fs; fs = fs->next)
-        if (fs->final && fs->span.t2 == it->seq)
+        if (fs->st == FS_DONE && fs->span.t2 == it->seq)
             deliver(f, fs, now);
 }
 
@@ -897,8 +895,7 @@ void tf_filler_on_frame(tf_filler *f, uint64_t seq, tf_msgbuf *buf, uint64_t now
         for (fspan *fs = f->owned; fs; fs = fs->next) {
             if (fs->st != FS_CONTEXT)
                 continue;
-            uint64_t ready =
-                fs->span.t2 + tf_span_context_after(&fs->span, fs->p.k, fs->p.context_max);
+            uint64_t ready = ready_seq(fs);
             if (seq >= ready)
                 dispatch(f, fs, now_ns);
             else if (ready < f->ready_min)
@@ -942,9 +939,8 @@ static void drop_owned(tf_filler *f, tf_span_reason reason, uint64_t now) {
     f->queued = 0;
     for (fspan *fs = f->owned, *next; fs; fs = next) {
         next = fs->next;
-        if (!fs->final && fs->st != FS_RUNNING) {
+        if (fs->st != FS_DONE && fs->st != FS_RUNNING) {
             fs->start_ns = fs->end_ns = now;
-            fs->st = FS_DONE;
             snprintf(fs->rep.why, sizeof(fs->rep.why), "%s",
                      f->closing || f->d->stopping ? "the daemon stopped first"
                                                   : "the definitions changed first");
