@@ -6,6 +6,8 @@
 #include <setjmp.h>
 #include <cmocka.h>
 
+#include "tf_testfiles.h"
+
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -485,57 +487,7 @@ static void test_pca_reconstruct(void **state) {
 /* A real take: walk_free_01 (41 markers, 73 frames). One marker is hidden in one frame and
  * rebuilt from the PCA of the other 72 frames. */
 static int load_trc(const char *name, double **ret, size_t *frames, size_t *cols) {
-    const char *dir = getenv("TF_TESTDATA");
-    if (!dir)
-        return -1;
-    char path[1024];
-    snprintf(path, sizeof(path), "%s/%s", dir, name);
-    FILE *fp = fopen(path, "r");
-    if (!fp)
-        return -1;
-    static char line[1 << 16];
-    size_t cap = 0, fr = 0, nc = 0;
-    double *v = NULL;
-    int lineno = 0;
-    while (fgets(line, sizeof(line), fp)) {
-        if (++lineno <= 5)
-            continue;
-        char *p = line;
-        size_t field = 0, c = 0;
-        double row[1024];
-        while (*p && *p != '\n' && *p != '\r') {
-            char *end;
-            double val = strtod(p, &end);
-            if (end == p)
-                val = NAN;
-            if (field >= 2 && c < 1024)
-                row[c++] = val;
-            field++;
-            p = end;
-            while (*p && *p != '\t' && *p != '\n' && *p != '\r')
-                p++;
-            if (*p == '\t')
-                p++;
-            else
-                break;
-        }
-        if (field < 3)
-            continue;
-        if (!nc)
-            nc = c;
-        if (fr == cap) {
-            cap = cap ? 2 * cap : 128;
-            v = realloc(v, cap * nc * sizeof(double));
-            assert_non_null(v);
-        }
-        memcpy(v + fr * nc, row, nc * sizeof(double));
-        fr++;
-    }
-    fclose(fp);
-    *ret = v;
-    *frames = fr;
-    *cols = nc;
-    return fr ? 0 : -1;
+    return load_take_values("TF_TESTDATA", name, ret, frames, cols) ? 0 : -1;
 }
 
 static void test_pca_real_take(void **state) {

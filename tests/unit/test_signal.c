@@ -5,6 +5,8 @@
 #include <setjmp.h>
 #include <cmocka.h>
 
+#include "tf_testfiles.h"
+
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -13,7 +15,7 @@
 #include "tf_error.h"
 #include "tf_signal.h"
 
-/* ---- A tiny TRC loader: the numeric columns after Frame# and Time, frames as rows ---- */
+/* ---- A real take as columns: x, y, z of every marker, frames as rows ---- */
 
 typedef struct trc_cols {
     double *v; /* [frame][col] */
@@ -21,59 +23,7 @@ typedef struct trc_cols {
 } trc_cols;
 
 static int load_trc(const char *dir_env, const char *name, trc_cols *out) {
-    const char *dir = getenv(dir_env);
-    if (!dir)
-        return -1;
-    char path[1024];
-    snprintf(path, sizeof(path), "%s/%s", dir, name);
-    FILE *f = fopen(path, "r");
-    if (!f)
-        return -1;
-    static char line[1 << 16];
-    size_t cap = 0, frames = 0, cols = 0;
-    double *v = NULL;
-    int lineno = 0;
-    while (fgets(line, sizeof(line), f)) {
-        if (++lineno <= 5)
-            continue; /* the TRC header */
-        char *p = line;
-        size_t field = 0, c = 0;
-        double row[4096];
-        while (*p && *p != '\n' && *p != '\r') {
-            char *end;
-            double x = strtod(p, &end);
-            if (end == p)
-                x = NAN; /* a blank field: missing */
-            if (field >= 2 && c < 4096)
-                row[c++] = x;
-            field++;
-            p = end;
-            while (*p && *p != '\t' && *p != '\n' && *p != '\r')
-                p++;
-            if (*p == '\t')
-                p++;
-            else
-                break;
-        }
-        if (field < 3)
-            continue; /* blank line */
-        if (!cols)
-            cols = c;
-        if (c < cols)
-            continue;
-        if (frames == cap) {
-            cap = cap ? 2 * cap : 256;
-            v = realloc(v, cap * cols * sizeof(double));
-            assert_non_null(v);
-        }
-        memcpy(v + frames * cols, row, cols * sizeof(double));
-        frames++;
-    }
-    fclose(f);
-    out->v = v;
-    out->frames = frames;
-    out->cols = cols;
-    return frames ? 0 : -1;
+    return load_take_values(dir_env, name, &out->v, &out->frames, &out->cols) ? 0 : -1;
 }
 
 static void column(const trc_cols *t, size_t c, double *x) {

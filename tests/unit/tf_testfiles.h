@@ -63,4 +63,23 @@ static inline bool load_take(const char *env, const char *name, tf_take *ret) {
     return true;
 }
 
+/* $env/name as a frames x (3 x markers) matrix of doubles, NaN where a marker is missing
+ * (malloc'd into *ret); false when the variable or the file is absent. */
+static inline bool load_take_values(const char *env, const char *name, double **ret,
+                                    size_t *ret_frames, size_t *ret_cols) {
+    tf_take t;
+    if (!load_take(env, name, &t))
+        return false;
+    size_t n = (size_t)t.n_frames * t.n_markers * 3;
+    double *v = malloc(n ? n * sizeof(*v) : 1);
+    assert_non_null(v);
+    for (size_t i = 0; i < n; i++)
+        v[i] = t.xyz[i];
+    *ret = v;
+    *ret_frames = t.n_frames;
+    *ret_cols = (size_t)t.n_markers * 3;
+    tf_take_done(&t);
+    return true;
+}
+
 #endif
