@@ -759,33 +759,39 @@ static char *join_label(const char *body, const char *name) {
     return c;
 }
 
-/* Labels ("Body:Marker" when there is more than one body) and per-marker body names. */
+/* Labels ("Body:Marker" when the take needs body prefixes to read back the same, see
+ * tf_take_body_labels) and per-marker body names. */
 static int make_labels(const tf_take *t, char ***ret_labels, char ***ret_bodies) {
     uint32_t n = t->n_markers;
+    char **prefixes;
+    int r = tf_take_body_labels(t, &prefixes);
+    if (r < 0)
+        return r;
     char **labels = calloc(n ? n : 1, sizeof(*labels));
     char **bodies = calloc(n ? n : 1, sizeof(*bodies));
-    int r = labels && bodies ? 0 : TF_E_NOMEM;
+    if (!labels || !bodies)
+        r = TF_E_NOMEM;
     for (uint32_t m = 0; r == 0 && m < n; m++) {
-        const char *name = t->names && t->names[m] ? t->names[m] : NULL;
-        char *numbered = name ? NULL : numbered_name(m);
-        if (!name)
-            name = numbered;
-        const char *body = t->n_bodies ? t->bodies[tf_take_body_of(t, m)].name : "";
+        /* A marker without a name, or with a blank one, is numbered as the reader would. */
+        const char *name = t->names && t->names[m] ? t->names[m] : "";
+        char *plain = trimmed((const uint8_t *)name, strlen(name));
+        if (plain && !*plain) {
+            free(plain);
+            plain = numbered_name(m);
+        }
+        uint32_t b = tf_take_body_of(t, m);
+        const char *body = t->n_bodies ? t->bodies[b].name : "";
         bodies[m] = trimmed((const uint8_t *)body, strlen(body));
-        labels[m] = !name ? NULL
-                    : t->n_bodies > 1 ? join_label(body, name)
-                                      : trimmed((const uint8_t *)name, strlen(name));
-        free(numbered);
+        labels[m] = plain && prefixes ? join_label(prefixes[b], plain) : plain;
+        if (labels[m] != plain)
+            free(plain);
         if (!labels[m] || !bodies[m])
             r = TF_E_NOMEM;
     }
+    tf_take_free_labels(prefixes, t->n_bodies);
     if (r < 0) {
-        for (uint32_t m = 0; labels && bodies && m < n; m++) {
-            free(labels[m]);
-            free(bodies[m]);
-        }
-        free(labels);
-        free(bodies);
+        tf_take_free_labels(labels, n);
+        tf_take_free_labels(bodies, n);
         return r;
     }
     *ret_labels = labels;
@@ -893,12 +899,8 @@ int tf_c3d_write(const tf_take *t, tf_buf *out) {
         o.b.len = 0;
         put_params(&o, t, labels, bodies, data_start, first, trial);
     }
-    for (uint32_t m = 0; m < t->n_markers; m++) {
-        free(labels[m]);
-        free(bodies[m]);
-    }
-    free(labels);
-    free(bodies);
+    tf_take_free_labels(labels, t->n_markers);
+    tf_take_free_labels(bodies, t->n_markers);
 
     size_t pad = (C3D_BLOCK - data_bytes % C3D_BLOCK) % C3D_BLOCK;
     size_t start = out->len;

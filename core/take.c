@@ -67,21 +67,28 @@ static size_t prefix_len(const char *label) {
     return (size_t)(c - label);
 }
 
+/* The body a label names: its prefix, or `stem` for a label without one. */
+static const char *label_body(const char *label, const char *stem, size_t *len) {
+    size_t pl = prefix_len(label);
+    *len = pl ? pl : strlen(stem);
+    return pl ? label : stem;
+}
+
 int tf_take_group_bodies(tf_take *t, const char *stem) {
     uint32_t n = t->n_markers;
+    const char *unprefixed = stem && *stem ? stem : "take";
     bool any_prefix = false;
     for (uint32_t m = 0; m < n; m++)
         any_prefix |= prefix_len(t->names[m]) > 0;
     if (!any_prefix) {
-        const char *s = stem && *stem ? stem : "take";
-        int r = add_body(t, s, strlen(s), 0);
+        int r = add_body(t, unprefixed, strlen(unprefixed), 0);
         if (r < 0)
             return r;
         t->bodies[0].count = n;
         return 0;
     }
-    /* Stable grouping by prefix in order of first appearance; markers with no prefix join
-     * a body named after the stem. */
+    /* Stable grouping by body name in order of first appearance; markers with no prefix
+     * belong to the body named after the stem (with any marker whose prefix is the stem). */
     uint32_t *order = malloc((n ? n : 1) * sizeof(*order));
     bool *placed = calloc(n ? n : 1, sizeof(*placed));
     char **names = malloc((n ? n : 1) * sizeof(*names));
@@ -92,13 +99,13 @@ int tf_take_group_bodies(tf_take *t, const char *stem) {
     for (uint32_t m = 0; r == 0 && m < n; m++) {
         if (placed[m])
             continue;
-        size_t pl = prefix_len(t->names[m]);
-        const char *bname = pl ? t->names[m] : (stem && *stem ? stem : "take");
-        size_t blen = pl ? pl : strlen(bname);
+        size_t blen;
+        const char *bname = label_body(t->names[m], unprefixed, &blen);
         r = add_body(t, bname, blen, k);
         for (uint32_t j = m; r == 0 && j < n; j++) {
-            size_t pj = prefix_len(t->names[j]);
-            if (placed[j] || pj != pl || (pl && strncmp(t->names[j], t->names[m], pl) != 0))
+            size_t jlen;
+            const char *jname = label_body(t->names[j], unprefixed, &jlen);
+            if (placed[j] || jlen != blen || strncmp(jname, bname, blen) != 0)
                 continue;
             placed[j] = true;
             order[k++] = j;
@@ -109,8 +116,15 @@ int tf_take_group_bodies(tf_take *t, const char *stem) {
         for (uint32_t i = 0; i < n; i++) {
             char *old = t->names[order[i]];
             size_t pl = prefix_len(old);
-            if (pl)
-                memmove(old, old + pl + 1, strlen(old + pl + 1) + 1);
+            if (pl) {
+                /* "Body: Marker" names "Marker": a writer puts no space after the ':'. */
+                size_t skip = pl + 1;
+                while (old[skip] == ' ' || old[skip] == '\t')
+                    skip++;
+                if (old[skip] == '\0') /* an all-blank name stays as it is */
+                    skip = pl + 1;
+                memmove(old, old + skip, strlen(old + skip) + 1);
+            }
             names[i] = old;
         }
         for (uint32_t f = 0; f < t->n_frames; f++)
@@ -127,6 +141,63 @@ int tf_take_group_bodies(tf_take *t, const char *stem) {
     free(names);
     free(xyz);
     return r;
+}
+
+/* Body b's label: its name trimmed of spaces, with tabs, line breaks and ':' as '_', cut
+ * to TF_BODY_LABEL_MAX bytes, "BodyN" when that leaves nothing, and "_2", "_3" ... added
+ * while an earlier body's label is the same. */
+static char *body_label(const tf_take *t, uint32_t b, char *const *labels) {
+    char base[TF_BODY_LABEL_MAX + 1];
+    const char *s = t->bodies[b].name ? t->bodies[b].name : "";
+    size_t n = 0;
+    while (*s == ' ')
+        s++;
+    for (; *s && n < TF_BODY_LABEL_MAX; s++)
+        base[n++] = (*s == '\t' || *s == '\r' || *s == '\n' || *s == ':') ? '_' : *s;
+    while (n && base[n - 1] == ' ')
+        n--;
+    base[n] = '\0';
+    if (n == 0)
+        snprintf(base, sizeof(base), "Body%u", b + 1);
+    char *label = malloc(sizeof(base) + 12);
+    if (!label)
+        return NULL;
+    for (unsigned suffix = 1;; suffix++) {
+        if (suffix == 1)
+            snprintf(label, sizeof(base) + 12, "%s", base);
+        else
+            snprintf(label, sizeof(base) + 12, "%s_%u", base, suffix);
+        bool taken = false;
+        for (uint32_t i = 0; i < b && !taken; i++)
+            taken = strcmp(labels[i], label) == 0;
+        if (!taken)
+            return label;
+    }
+}
+
+int tf_take_body_labels(const tf_take *t, char ***ret) {
+    *ret = NULL;
+    bool needed = t->n_bodies > 1;
+    for (uint32_t m = 0; !needed && t->n_bodies == 1 && m < t->n_markers; m++)
+        needed = t->names && prefix_len(t->names[m]) > 0;
+    if (!needed)
+        return 0;
+    char **labels = calloc(t->n_bodies, sizeof(*labels));
+    if (!labels)
+        return TF_E_NOMEM;
+    for (uint32_t b = 0; b < t->n_bodies; b++)
+        if (!(labels[b] = body_label(t, b, labels))) {
+            tf_take_free_labels(labels, b);
+            return TF_E_NOMEM;
+        }
+    *ret = labels;
+    return 0;
+}
+
+void tf_take_free_labels(char **labels, uint32_t n) {
+    for (uint32_t i = 0; labels && i < n; i++)
+        free(labels[i]);
+    free(labels);
 }
 
 static char *dup_str(const char *s) {

@@ -44,6 +44,14 @@ int tf_take_alloc(tf_take *t, uint32_t n_frames, uint32_t n_markers);
  * has a prefix, one body named `stem`. Labels must already be in t->names; markers are
  * reordered so each body's markers are contiguous. */
 int tf_take_group_bodies(tf_take *t, const char *stem);
+/* The body prefixes a writer puts before marker names ("Body:Marker") so that the file reads
+ * back with the same markers in each body: *ret stays NULL when none is needed (at most one
+ * body and no marker name that reads as prefixed); otherwise one label per body, distinct,
+ * non-empty, without ':', tabs or line breaks, at most TF_BODY_LABEL_MAX bytes plus a "_N"
+ * suffix. Free with tf_take_free_labels(labels, t->n_bodies). */
+enum { TF_BODY_LABEL_MAX = 64 };
+int tf_take_body_labels(const tf_take *t, char ***ret);
+void tf_take_free_labels(char **labels, uint32_t n);
 int tf_take_copy(tf_take *dst, const tf_take *src);
 
 static inline float *tf_take_at(const tf_take *t, uint32_t frame, uint32_t marker) {

@@ -952,13 +952,13 @@ static int format_double(double v, int lo, char *buf, size_t cap) {
 }
 
 /* Text that cannot break the tab-separated layout: tabs and line breaks become '_'. */
-static int put_clean(tf_buf *out, const char *s, size_t n, bool colon_too) {
+static int put_clean(tf_buf *out, const char *s, size_t n) {
     int r = tf_buf_reserve(out, n);
     if (r < 0)
         return r;
     for (size_t i = 0; i < n; i++) {
         char c = s[i];
-        if (c == '\t' || c == '\r' || c == '\n' || (colon_too && c == ':'))
+        if (c == '\t' || c == '\r' || c == '\n')
             c = '_';
         out->data[out->len++] = (uint8_t)c;
     }
@@ -974,71 +974,19 @@ static void trim(const char **s, size_t *n) {
         (*n)--;
 }
 
-/* Whether the reader would take text before a ':' in this label as a body prefix (the
- * rule of tf_take_group_bodies: a ':' that is neither first nor last). */
-static bool has_prefix(const char *label) {
-    const char *c = label ? strchr(label, ':') : NULL;
-    return c && c != label && c[1] != '\0';
-}
-
-/* The body prefix written for body b: its name without tabs, line breaks or ':', never
- * empty, and different from every earlier body's, so that reading the file back groups
- * exactly the same markers (the reader merges bodies with equal prefixes). */
-static int body_label(const tf_take *t, uint32_t b, char **labels) {
-    const char *s = t->bodies[b].name ? t->bodies[b].name : "";
-    size_t n = strlen(s);
-    trim(&s, &n);
-    char tmp[32];
-    if (n == 0) {
-        n = (size_t)snprintf(tmp, sizeof(tmp), "Body%u", b + 1);
-        s = tmp;
-    }
-    tf_buf lb;
-    tf_buf_init(&lb);
-    for (unsigned suffix = 1;; suffix++) {
-        lb.len = 0;
-        int r = put_clean(&lb, s, n, true);
-        if (r == 0 && suffix > 1)
-            r = tf_buf_printf(&lb, "_%u", suffix);
-        if (r == 0)
-            r = tf_buf_append(&lb, "", 1);
-        if (r < 0) {
-            tf_buf_done(&lb);
-            return r;
-        }
-        bool taken = false;
-        for (uint32_t i = 0; i < b && !taken; i++)
-            taken = strcmp(labels[i], (const char *)lb.data) == 0;
-        if (!taken)
-            break;
-    }
-    labels[b] = (char *)lb.data;
-    return 0;
-}
-
 static int write_names(const tf_take *t, tf_buf *out) {
-    bool prefix = t->n_bodies > 1;
-    for (uint32_t m = 0; !prefix && t->n_bodies == 1 && m < t->n_markers; m++)
-        prefix = has_prefix(t->names[m]);
-    char **labels = NULL;
-    int r = 0;
-    if (prefix) {
-        labels = calloc(t->n_bodies, sizeof(*labels));
-        if (!labels)
-            return TF_E_NOMEM;
-        for (uint32_t b = 0; r == 0 && b < t->n_bodies; b++)
-            r = body_label(t, b, labels);
-    }
+    char **labels;
+    int r = tf_take_body_labels(t, &labels);
     if (r == 0)
         r = tf_buf_printf(out, "Frame#\tTime");
     for (uint32_t m = 0; r == 0 && m < t->n_markers; m++) {
         r = tf_buf_append(out, "\t", 1);
         /* Markers outside every body (a take never grouped) get no prefix. */
         uint32_t b = t->n_bodies;
-        for (uint32_t i = 0; prefix && i < t->n_bodies; i++)
+        for (uint32_t i = 0; labels && i < t->n_bodies; i++)
             if (m >= t->bodies[i].first && m - t->bodies[i].first < t->bodies[i].count)
                 b = i;
-        if (r == 0 && prefix && b < t->n_bodies)
+        if (r == 0 && labels && b < t->n_bodies)
             r = tf_buf_printf(out, "%s:", labels[b]);
         const char *s = t->names[m] ? t->names[m] : "";
         size_t n = strlen(s);
@@ -1048,16 +996,13 @@ static int write_names(const tf_take *t, tf_buf *out) {
         if (r == 0 && n == 0)
             r = tf_buf_printf(out, "Unnamed_%u", m + 1);
         else if (r == 0)
-            r = put_clean(out, s, n, false);
+            r = put_clean(out, s, n);
         if (r == 0)
             r = tf_buf_append(out, "\t\t", 2);
     }
     if (r == 0)
         r = tf_buf_append(out, "\t\r\n", 3);
-    if (labels)
-        for (uint32_t b = 0; b < t->n_bodies; b++)
-            free(labels[b]);
-    free(labels);
+    tf_take_free_labels(labels, t->n_bodies);
     return r;
 }
 
@@ -1066,7 +1011,7 @@ static int write_body(const tf_take *t, const char *file_name, tf_buf *out) {
     format_double(t->rate_hz, 2, rate, sizeof(rate));
     int r = tf_buf_append(out, "PathFileType\t4\t(X/Y/Z)\t", 23);
     if (r == 0 && file_name)
-        r = put_clean(out, file_name, strlen(file_name), false);
+        r = put_clean(out, file_name, strlen(file_name));
     if (r == 0)
         r = tf_buf_printf(out, "\r\nDataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\t"
                                "OrigDataRate\tOrigDataStartFrame\tOrigNumFrames\r\n");
@@ -1076,7 +1021,7 @@ static int write_body(const tf_take *t, const char *file_name, tf_buf *out) {
     const char *us = t->units;
     trim(&us, &un);
     if (r == 0)
-        r = un ? put_clean(out, us, un, false) : tf_buf_append(out, "mm", 2);
+        r = un ? put_clean(out, us, un) : tf_buf_append(out, "mm", 2);
     if (r == 0)
         r = tf_buf_printf(out, "\t%s\t%d\t%u\r\n", rate, (int)t->first_frame, t->n_frames);
     if (r == 0)

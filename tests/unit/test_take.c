@@ -96,6 +96,112 @@ static void test_prefixes_make_bodies_and_reorder(void **state) {
     tf_take_done(&t);
 }
 
+/* Markers without a prefix belong to the body named after the stem, the same body as
+ * markers whose prefix is the stem: one body per name, never two of the same name. */
+static void test_unprefixed_join_the_stem_body(void **state) {
+    (void)state;
+    static const char *const names[4] = {"walk:HEAD", "C7", "Other: LKNE", "T10"};
+    tf_take t;
+    make(&t, names);
+    assert_int_equal(tf_take_group_bodies(&t, "walk"), 0);
+    assert_int_equal(t.n_bodies, 2);
+    assert_string_equal(t.bodies[0].name, "walk");
+    assert_int_equal(t.bodies[0].count, 3);
+    assert_string_equal(t.bodies[1].name, "Other");
+    /* The blank after the ':' is not part of the name; C7 kept its data when T10 moved. */
+    assert_string_equal(t.names[3], "LKNE");
+    assert_string_equal(t.names[2], "T10");
+    assert_true(tf_take_at(&t, 4, 1)[0] == 104.0f);
+    assert_true(tf_take_at(&t, 4, 2)[0] == 304.0f);
+    tf_take_done(&t);
+}
+
+/* A take whose bodies are given, not read: names, first markers, counts. */
+static void set_bodies(tf_take *t, uint32_t n, const char *const *names, const uint32_t *counts) {
+    t->bodies = calloc(n, sizeof(*t->bodies));
+    assert_non_null(t->bodies);
+    t->n_bodies = n;
+    for (uint32_t b = 0, first = 0; b < n; first += counts[b], b++)
+        t->bodies[b] = (tf_take_body){.name = dup(names[b]), .first = first, .count = counts[b]};
+}
+
+static void test_body_labels(void **state) {
+    (void)state;
+    static const char *const plain[4] = {"A", "B", "C", "D"};
+    static const char *const colon[4] = {"A", "x:y", "C", "D"};
+    static const char *const bnames[4] = {"Nurse", "Nurse", "", " a:b\t"};
+    static const uint32_t one[1] = {4}, four[4] = {1, 1, 1, 1};
+    char **labels;
+    tf_take t;
+    /* One body and plain names: no prefix, the reader names the body after the file. */
+    make(&t, plain);
+    set_bodies(&t, 1, bnames, one);
+    assert_int_equal(tf_take_body_labels(&t, &labels), 0);
+    assert_null(labels);
+    tf_take_done(&t);
+    /* One body but a name that reads as prefixed: a prefix keeps it one body. */
+    make(&t, colon);
+    set_bodies(&t, 1, bnames, one);
+    assert_int_equal(tf_take_body_labels(&t, &labels), 0);
+    assert_non_null(labels);
+    assert_string_equal(labels[0], "Nurse");
+    tf_take_free_labels(labels, 1);
+    tf_take_done(&t);
+    /* Four bodies: distinct, non-empty, no ':' or tab. */
+    make(&t, plain);
+    set_bodies(&t, 4, bnames, four);
+    assert_int_equal(tf_take_body_labels(&t, &labels), 0);
+    assert_non_null(labels);
+    assert_string_equal(labels[0], "Nurse");
+    assert_string_equal(labels[1], "Nurse_2");
+    assert_string_equal(labels[2], "Body3");
+    assert_string_equal(labels[3], "a_b_");
+    tf_take_free_labels(labels, 4);
+    tf_take_done(&t);
+}
+
+/* Both writers keep a take's bodies apart when two have the same name, or when a marker
+ * name has a ':' (the fuzz_c3d find regress_db93edab3a86 was such a take): read back, each
+ * body has the same markers with the same values. */
+static void test_writers_keep_bodies_apart(void **state) {
+    (void)state;
+    static const char *const names[4] = {"HEAD", "x:y", "HEAD", "LKNE"};
+    static const char *const bnames[3] = {"walk", "walk", "Other"};
+    static const uint32_t counts[3] = {2, 1, 1};
+    for (int format = 0; format < 2; format++) {
+        tf_take t, back;
+        make(&t, names);
+        set_bodies(&t, 3, bnames, counts);
+        hide(&t, 1, 2, 5);
+        tf_take_at(&t, 0, 0)[2] = 0.5f; /* (0, 0, 0) would read back as missing from C3D */
+        tf_buf out;
+        tf_buf_init(&out);
+        tf_parse_err err;
+        if (format == 0) {
+            assert_int_equal(tf_c3d_write(&t, &out), 0);
+            assert_int_equal(tf_c3d_read(&back, out.data, out.len, "walk", &err), 0);
+        } else {
+            assert_int_equal(tf_trc_write(&t, "walk.trc", &out), 0);
+            assert_int_equal(tf_trc_read(&back, out.data, out.len, "walk", &err), 0);
+        }
+        assert_int_equal(back.n_bodies, 3);
+        for (uint32_t b = 0; b < 3; b++) {
+            assert_int_equal(back.bodies[b].first, t.bodies[b].first);
+            assert_int_equal(back.bodies[b].count, t.bodies[b].count);
+        }
+        assert_string_equal(back.names[1], "x:y");
+        for (uint32_t f = 0; f < 10; f++)
+            for (uint32_t m = 0; m < 4; m++) {
+                assert_int_equal(tf_take_missing(&back, f, m), tf_take_missing(&t, f, m));
+                if (!tf_take_missing(&t, f, m))
+                    assert_memory_equal(tf_take_at(&back, f, m), tf_take_at(&t, f, m), 12);
+            }
+        tf_take_done(&back);
+        tf_take_done(&t);
+        tf_buf_done(&out);
+    }
+}
+
 static void test_gap_stats_interior_only(void **state) {
     (void)state;
     static const char *const names[4] = {"A", "B", "C", "D"};
@@ -181,6 +287,9 @@ int main(void) {
         cmocka_unit_test(test_alloc_all_missing),
         cmocka_unit_test(test_one_body_named_after_stem),
         cmocka_unit_test(test_prefixes_make_bodies_and_reorder),
+        cmocka_unit_test(test_unprefixed_join_the_stem_body),
+        cmocka_unit_test(test_body_labels),
+        cmocka_unit_test(test_writers_keep_bodies_apart),
         cmocka_unit_test(test_gap_stats_interior_only),
         cmocka_unit_test(test_cut_and_decimate),
         cmocka_unit_test(test_copy_is_deep),
