@@ -483,7 +483,7 @@ static int split_hp(const char *s, int hosts, bool port_optional, uint16_t def_p
     } else {
         unsigned long p = 0;
         size_t i = 0;
-        for (; is_digit(port[i]) && i < 6; i++)
+        for (; i < 6 && is_digit(port[i]); i++)
             p = p * 10 + (unsigned long)(port[i] - '0');
         if (i == 0 || port[i] != '\0' || p < port_min || p > 65535) {
             format(why, cap, "has a bad port (expected %u..65535)", port_min);
