@@ -81,12 +81,15 @@ int tf_msgbuf_defs(const tf_defs *d, tf_msgbuf **ret_buf) {
 
 /* ---- TKFL connections ---- */
 
-/* One queued message: the header is per write (it carries this connection's seq), the
- * payload is shared. The struct lives until the write callback. */
+/* One write of n messages: the headers are per write (they carry this connection's seqs),
+ * the payloads are shared. The struct lives until the write callback. */
 typedef struct tkfl_write {
     uv_write_t req;
-    tf_msgbuf *payload;
-    uint8_t hdr[TF_TKFL_HDR];
+    size_t n;
+    struct {
+        tf_msgbuf *payload;
+        uint8_t hdr[TF_TKFL_HDR];
+    } m[];
 } tkfl_write;
 
 static void conn_handle_closed(uv_handle_t *h) {
@@ -182,36 +185,52 @@ size_t tf_conn_queue(const tf_conn *c) {
 static void conn_written(uv_write_t *req, int status) {
     tkfl_write *w = (tkfl_write *)req;
     tf_conn *c = req->handle->data;
-    tf_msgbuf_unref(w->payload);
+    for (size_t i = 0; i < w->n; i++)
+        tf_msgbuf_unref(w->m[i].payload);
     free(w);
     /* A failed write means the peer is gone: nothing later can reach it either. */
     if (status < 0 && status != UV_ECANCELED)
         tf_conn_close(c);
 }
 
-int tf_conn_send(tf_conn *c, uint16_t type, tf_msgbuf *payload) {
+int tf_conn_sendv(tf_conn *c, uint16_t type, tf_msgbuf *const *payloads, size_t n) {
     if (!tf_conn_usable(c))
         return UV_EPIPE;
-    size_t n = payload ? payload->len : 0;
-    if (n > UINT32_MAX)
-        return TF_E_TOO_LARGE;
-    tkfl_write *w = malloc(sizeof(*w));
+    if (n == 0 || n > TF_CONN_SENDV_MAX)
+        return TF_E_ARG;
+    for (size_t i = 0; i < n; i++)
+        if (payloads[i] && payloads[i]->len > UINT32_MAX)
+            return TF_E_TOO_LARGE;
+    tkfl_write *w = malloc(sizeof(*w) + n * sizeof(w->m[0]));
     if (!w)
         return TF_E_NOMEM;
-    tf_tkfl_hdr_encode(type, (uint32_t)n, c->tx_seq, w->hdr);
-    w->payload = tf_msgbuf_ref(payload);
-    uv_buf_t bufs[2] = {uv_buf_init((char *)w->hdr, TF_TKFL_HDR),
-                        uv_buf_init(n ? (char *)payload->data : NULL, (unsigned)n)};
-    int r = uv_write(&w->req, (uv_stream_t *)&c->tcp, bufs, n ? 2 : 1, conn_written);
+    w->n = n;
+    uv_buf_t bufs[2 * TF_CONN_SENDV_MAX];
+    bufs[0] = uv_buf_init(NULL, 0); /* n >= 1 sets it; said for the compiler */
+    unsigned nb = 0;
+    for (size_t i = 0; i < n; i++) {
+        size_t len = payloads[i] ? payloads[i]->len : 0;
+        tf_tkfl_hdr_encode(type, (uint32_t)len, c->tx_seq + (uint32_t)i, w->m[i].hdr);
+        w->m[i].payload = tf_msgbuf_ref(payloads[i]);
+        bufs[nb++] = uv_buf_init((char *)w->m[i].hdr, TF_TKFL_HDR);
+        if (len)
+            bufs[nb++] = uv_buf_init((char *)payloads[i]->data, (unsigned)len);
+    }
+    int r = uv_write(&w->req, (uv_stream_t *)&c->tcp, bufs, nb, conn_written);
     if (r < 0) {
-        tf_msgbuf_unref(w->payload);
+        for (size_t i = 0; i < n; i++)
+            tf_msgbuf_unref(w->m[i].payload);
         free(w);
         tf_conn_close(c);
         return r;
     }
-    c->tx_seq++;
-    c->msgs_out++;
+    c->tx_seq += (uint32_t)n;
+    c->msgs_out += n;
     return 0;
+}
+
+int tf_conn_send(tf_conn *c, uint16_t type, tf_msgbuf *payload) {
+    return tf_conn_sendv(c, type, &payload, 1);
 }
 
 int tf_conn_send_bytes(tf_conn *c, uint16_t type, const void *p, size_t n) {

@@ -73,6 +73,10 @@ int tf_conn_start(tf_conn *c);
  * The write holds its own reference. 0, or a UV_* error / TF_E_* code (the connection is
  * then closed). Sending on a closing or shut-down connection returns UV_EPIPE. */
 int tf_conn_send(tf_conn *c, uint16_t type, tf_msgbuf *payload);
+/* The same for n (1..TF_CONN_SENDV_MAX) messages of one type in one write: one system call
+ * where n sends would make n. */
+enum { TF_CONN_SENDV_MAX = 64 };
+int tf_conn_sendv(tf_conn *c, uint16_t type, tf_msgbuf *const *payloads, size_t n);
 int tf_conn_send_bytes(tf_conn *c, uint16_t type, const void *p, size_t n);
 /* ERROR message with code and printf text. */
 int tf_conn_send_error(tf_conn *c, int32_t code, const char *fmt, ...)

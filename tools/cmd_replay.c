@@ -22,8 +22,9 @@
 #define CLIENT_QUEUE_LIMIT ((size_t)64 << 20)
 /* --max sends while every client has less than this queued in libuv. */
 #define MAX_MODE_WATERMARK ((size_t)256 << 10)
-/* Frames sent per loop turn in --max mode, so reads and signals still get their turn. */
-#define MAX_MODE_BATCH 64
+/* Frames sent per loop turn (in one write per client) in --max mode, so reads and signals
+ * still get their turn. */
+#define MAX_MODE_BATCH TF_CONN_SENDV_MAX
 /* How long a shutdown waits for a client to take its last bytes before closing anyway. */
 #define LINGER_MS 2000
 #define SDK2_PEERS 64
@@ -415,39 +416,51 @@ static void drop_client(client *c, const char *why) {
     tf_conn_shutdown(&c->conn, LINGER_MS);
 }
 
-static void send_frame(replay *rp) {
-    tf_msgbuf *buf = NULL;
-    int r = encode_frame(rp, rp->sent, &buf);
-    if (r < 0) {
-        tf_cli_error(CMD, "encoding frame %llu: %s", (unsigned long long)rp->sent,
-                     tf_strerror(r));
-        finish(rp);
+/* Sends the next n frames (n <= MAX_MODE_BATCH; fewer at the end of a take that does not
+ * loop) to every client in one write each, and multicasts each. */
+static void send_frames(replay *rp, uint32_t n) {
+    tf_msgbuf *bufs[MAX_MODE_BATCH];
+    if (!rp->o.loop && n > rp->take.n_frames - rp->sent)
+        n = (uint32_t)(rp->take.n_frames - rp->sent);
+    if (n == 0 || n > MAX_MODE_BATCH)
         return;
+    for (uint32_t k = 0; k < n; k++) {
+        int r = encode_frame(rp, rp->sent + k, &bufs[k]);
+        if (r < 0) {
+            tf_cli_error(CMD, "encoding frame %llu: %s", (unsigned long long)(rp->sent + k),
+                         tf_strerror(r));
+            while (k > 0)
+                tf_msgbuf_unref(bufs[--k]);
+            finish(rp);
+            return;
+        }
     }
     tf_msgbuf_unref(rp->newest);
-    rp->newest = buf;
+    rp->newest = tf_msgbuf_ref(bufs[n - 1]);
     for (client *c = rp->clients, *next; c; c = next) {
         next = c->next;
         if (!c->hello || !tf_conn_usable(&c->conn))
             continue;
-        if (tf_conn_send(&c->conn, TF_PKT_FRAME_OF_DATA, buf) < 0)
+        if (tf_conn_sendv(&c->conn, TF_PKT_FRAME_OF_DATA, bufs, n) < 0)
             continue;
         if (tf_conn_queue(&c->conn) > CLIENT_QUEUE_LIMIT)
             drop_client(c, "client too slow: more than 64 MiB queued");
     }
-    if (rp->have_udp) {
+    for (uint32_t k = 0; rp->have_udp && k < n; k++) {
         /* Datagrams the kernel cannot take yet wait in libuv; past the limit a frame is
          * not multicast at all (and counted), as a lossy medium would lose it. */
         if (uv_udp_get_send_queue_size(&rp->udp) > CLIENT_QUEUE_LIMIT) {
             rp->udp_skipped++;
-        } else {
-            r = tf_udp_send(&rp->udp, (const struct sockaddr *)&rp->group, TF_PKT_FRAME_OF_DATA,
-                            buf);
-            if (r < 0 && rp->udp_errors++ == 0)
-                tf_cli_error(CMD, "multicast send: %s", uv_strerror(r));
+            continue;
         }
+        int r = tf_udp_send(&rp->udp, (const struct sockaddr *)&rp->group,
+                            TF_PKT_FRAME_OF_DATA, bufs[k]);
+        if (r < 0 && rp->udp_errors++ == 0)
+            tf_cli_error(CMD, "multicast send: %s", uv_strerror(r));
     }
-    rp->sent++;
+    for (uint32_t k = 0; k < n; k++)
+        tf_msgbuf_unref(bufs[k]);
+    rp->sent += n;
     if (!rp->o.loop && rp->sent >= rp->take.n_frames)
         finish(rp);
 }
@@ -467,14 +480,13 @@ static void pump(replay *rp) {
     if (!rp->playing || rp->ending)
         return;
     if (rp->o.max) {
-        for (int n = 0; n < MAX_MODE_BATCH && rp->playing && !rp->ending; n++) {
-            if (backpressured(rp)) {
-                /* Waiting for the slowest reader: look again in a millisecond. */
-                uv_timer_start(&rp->tick, tick, 1, 0);
-                return;
-            }
-            send_frame(rp);
+        if (backpressured(rp)) {
+            /* Waiting for the slowest reader: look again in a millisecond. */
+            uv_timer_start(&rp->tick, tick, 1, 0);
+            return;
         }
+        /* One write of MAX_MODE_BATCH frames per client: one system call, not 64. */
+        send_frames(rp, MAX_MODE_BATCH);
         /* A 0 ms timer re-armed from its own callback runs again in the same loop pass
          * (libuv 1.44), so with no backpressure this starves reads and signals until the
          * take ends; a uv_idle handle instead showed rare stalls of the write queue. Known,
@@ -496,7 +508,7 @@ static void pump(replay *rp) {
             uv_timer_start(&rp->tick, tick, ms, 0);
             return;
         }
-        send_frame(rp);
+        send_frames(rp, 1);
         if (rp->ending)
             return;
     }
