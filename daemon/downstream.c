@@ -83,7 +83,7 @@ struct tf_downstream {
     bool listening, closing;
     struct sockaddr_storage bound;
     uint32_t hb_period_ms; /* the timer's current repeat */
-    ds_client *clients;
+    ds_client *clients, *clients_last; /* in order of connection: the first is written first */
     uint32_t n_counted;
     tf_msgbuf *newest[DS_CHANNELS];
     tf_msgbuf *empty_frame, *empty_defs; /* answers when there is nothing yet */
@@ -538,6 +538,8 @@ static void client_closed(tf_conn *conn) {
         s->clients = c->next;
     if (c->next)
         c->next->prev = c->prev;
+    else
+        s->clients_last = c->prev;
     if (c->counted)
         s->n_counted--;
     batch_discard(c, c->batch);
@@ -571,10 +573,12 @@ static void on_connection(uv_stream_t *srv, int status) {
     c->conn.on_close = client_closed;
     c->connected_ns = c->last_tx_ns = now;
     snprintf(c->addr, sizeof(c->addr), "?");
-    c->next = s->clients;
-    if (s->clients)
-        s->clients->prev = c;
-    s->clients = c;
+    c->prev = s->clients_last;
+    if (s->clients_last)
+        s->clients_last->next = c;
+    else
+        s->clients = c;
+    s->clients_last = c;
     if (uv_accept(srv, (uv_stream_t *)&c->conn.tcp) < 0 || s->closing) {
         tf_conn_close(&c->conn);
         return;
