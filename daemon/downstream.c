@@ -36,6 +36,14 @@ typedef struct ds_batch {
     uint8_t hdr[DS_BATCH_MAX][TF_TKFL_HDR];
 } ds_batch;
 
+/* A client's frame accounting (status; docs/RELIABILITY.md): every frame released on its
+ * channel while it was subscribed is offered; offered = sent + dropped (latest only) +
+ * refused (could not be queued), and once its writes are done sent = written + unsent
+ * (queued but cut off or failed before the kernel took it). */
+typedef struct ds_frame_counts {
+    uint64_t offered, sent, dropped, refused, written, unsent;
+} ds_frame_counts;
+
 /* A client that has left, as the status "clients" section keeps it. */
 #define DS_DEPARTED 64
 typedef struct ds_departed {
@@ -44,7 +52,7 @@ typedef struct ds_departed {
     int channel;           /* -1: never subscribed */
     bool latest_only;
     double connected_s;
-    uint64_t offered, sent, dropped, refused, written, unsent;
+    ds_frame_counts fc;
 } ds_departed;
 
 typedef struct ds_client {
@@ -55,12 +63,8 @@ typedef struct ds_client {
     char addr[64];
     uint64_t connected_ns;
     uint64_t last_tx_ns;   /* when the last message was queued, for heartbeats */
-    /* Accounting (status; docs/RELIABILITY.md): every frame released on its channel while
-     * it was subscribed is offered; offered = sent + dropped (latest only) + refused (could
-     * not be queued), and once its writes are done sent = written + unsent (queued but cut
-     * off or failed before the kernel took it). */
-    uint64_t frames_offered, frames_sent, frames_dropped, frames_refused;
-    uint64_t frames_written, frames_unsent, patches_sent;
+    ds_frame_counts fc;
+    uint64_t patches_sent;
     char why[160];         /* why it left, once it is leaving */
     size_t batch_mem;      /* bytes of the batches libuv still holds for it */
     uint32_t channel, flags;
@@ -133,7 +137,7 @@ static void client_lost(ds_client *c, int status) {
 static void batch_discard(ds_client *c, ds_batch *b) {
     if (!b)
         return;
-    c->frames_unsent += b->frames;
+    c->fc.unsent += b->frames;
     batch_free(b);
 }
 
@@ -143,9 +147,9 @@ static void batch_written(uv_write_t *req, int status) {
     ds_client *c = conn->data;
     c->batch_mem -= sizeof(*b);
     if (status == 0)
-        c->frames_written += b->frames;
+        c->fc.written += b->frames;
     else
-        c->frames_unsent += b->frames;
+        c->fc.unsent += b->frames;
     batch_free(b);
     /* A failed write means the peer is gone: nothing later can reach it either. */
     if (status < 0 && status != UV_ECANCELED)
@@ -188,7 +192,7 @@ static void client_flush(ds_client *c) {
             break;
         whole -= len;
         if (b->is_frame[i]) {
-            c->frames_written++;
+            c->fc.written++;
             b->frames--;
         }
     }
@@ -320,7 +324,7 @@ static void drop_slow(ds_client *c, uint64_t now) {
     tf_log_rl(&d->log, &s->rl_drop, now, TF_LOG_WARN, TF_LG_FANOUT,
               "client %s too slow: %zu bytes queued, over queue_limit %" PRIu64
               "; disconnected after %" PRIu64 " frames",
-              c->addr, q, queue_limit(s), c->frames_sent);
+              c->addr, q, queue_limit(s), c->fc.sent);
     char why[128];
     snprintf(why, sizeof(why), "client too slow: %zu bytes queued, over the limit of %" PRIu64,
              q, queue_limit(s));
@@ -488,7 +492,7 @@ static void client_end(tf_conn *conn, int status, const tf_decode_err *err) {
                                                            : uv_strerror(status));
     if (!c->dropped && tf_conn_usable(conn))
         tf_log(&c->s->d->log, TF_LOG_INFO, TF_LG_FANOUT,
-               "client %s left after %" PRIu64 " frames", c->addr, c->frames_sent);
+               "client %s left after %" PRIu64 " frames", c->addr, c->fc.sent);
     tf_conn_close(conn);
 }
 
@@ -521,12 +525,7 @@ static void record_departure(tf_downstream *s, const ds_client *c) {
     e->latest_only = latest_only(c);
     uint64_t now = uv_hrtime();
     e->connected_s = now > c->connected_ns ? (double)(now - c->connected_ns) / 1e9 : 0;
-    e->offered = c->frames_offered;
-    e->sent = c->frames_sent;
-    e->dropped = c->frames_dropped;
-    e->refused = c->frames_refused;
-    e->written = c->frames_written;
-    e->unsent = c->frames_unsent;
+    e->fc = c->fc;
 }
 
 static void client_closed(tf_conn *conn) {
@@ -730,22 +729,22 @@ static void fanout(tf_downstream *s, uint32_t channel, uint16_t type, tf_msgbuf 
         /* Definitions that arrived without a change notice still reach it before a frame. */
         if (c->hello && (!c->defs_sent || c->defs_gen != d->generation))
             client_sync_defs(c, now);
-        c->frames_offered += frame;
+        c->fc.offered += frame;
         if (latest_only(c) && client_queue(c) >= limit) {
             /* A viewer wants the newest frame, not every frame (nor late corrections):
              * skip until it catches up. */
             if (frame) {
-                c->frames_dropped++;
+                c->fc.dropped++;
                 d->counters.client_frames_dropped_latest++;
             }
             continue;
         }
         if (client_queue_msg(c, type, msg, now, frame) < 0) {
-            c->frames_refused += frame; /* net.c has closed it */
+            c->fc.refused += frame; /* net.c has closed it */
             continue;
         }
         if (frame)
-            c->frames_sent++;
+            c->fc.sent++;
         else
             c->patches_sent++;
         if (!latest_only(c) && client_queue(c) > limit)
@@ -791,6 +790,23 @@ void tf_downstream_close(tf_downstream *s, void (*done)(tf_daemon *d)) {
         tf_conn_shutdown(&c->conn, DS_LINGER_MS);
 }
 
+/* "channel": "live", "corrected", or null (-1: never subscribed). */
+static void add_channel(cJSON *e, int channel) {
+    if (channel >= 0)
+        cJSON_AddStringToObject(e, "channel", channel == 0 ? "live" : "corrected");
+    else
+        cJSON_AddNullToObject(e, "channel");
+}
+
+static void add_frame_counts(cJSON *e, const ds_frame_counts *fc) {
+    cJSON_AddNumberToObject(e, "frames_offered", (double)fc->offered);
+    cJSON_AddNumberToObject(e, "frames_sent", (double)fc->sent);
+    cJSON_AddNumberToObject(e, "frames_dropped", (double)fc->dropped);
+    cJSON_AddNumberToObject(e, "frames_refused", (double)fc->refused);
+    cJSON_AddNumberToObject(e, "frames_written", (double)fc->written);
+    cJSON_AddNumberToObject(e, "frames_unsent", (double)fc->unsent);
+}
+
 cJSON *tf_downstream_status(tf_downstream *s, uint64_t now_ns) {
     cJSON *o = cJSON_CreateObject();
     if (!o || !s)
@@ -821,18 +837,10 @@ cJSON *tf_downstream_status(tf_downstream *s, uint64_t now_ns) {
                                                       : "connected";
         cJSON_AddStringToObject(e, "address", c->addr);
         cJSON_AddStringToObject(e, "state", state);
-        if (c->subscribed)
-            cJSON_AddStringToObject(e, "channel", c->channel == 0 ? "live" : "corrected");
-        else
-            cJSON_AddNullToObject(e, "channel");
+        add_channel(e, c->subscribed ? (int)c->channel : -1);
         cJSON_AddNumberToObject(e, "flags", c->flags);
         cJSON_AddBoolToObject(e, "latest_only", latest_only(c));
-        cJSON_AddNumberToObject(e, "frames_offered", (double)c->frames_offered);
-        cJSON_AddNumberToObject(e, "frames_sent", (double)c->frames_sent);
-        cJSON_AddNumberToObject(e, "frames_dropped", (double)c->frames_dropped);
-        cJSON_AddNumberToObject(e, "frames_refused", (double)c->frames_refused);
-        cJSON_AddNumberToObject(e, "frames_written", (double)c->frames_written);
-        cJSON_AddNumberToObject(e, "frames_unsent", (double)c->frames_unsent);
+        add_frame_counts(e, &c->fc);
         cJSON_AddNumberToObject(e, "patches_sent", (double)c->patches_sent);
         cJSON_AddNumberToObject(e, "queued_bytes", (double)client_pending(c));
         cJSON_AddNumberToObject(e, "connected_s",
@@ -852,18 +860,10 @@ cJSON *tf_downstream_status(tf_downstream *s, uint64_t now_ns) {
         }
         cJSON_AddStringToObject(e, "address", g->addr);
         cJSON_AddStringToObject(e, "why", g->why);
-        if (g->channel >= 0)
-            cJSON_AddStringToObject(e, "channel", g->channel == 0 ? "live" : "corrected");
-        else
-            cJSON_AddNullToObject(e, "channel");
+        add_channel(e, g->channel);
         cJSON_AddBoolToObject(e, "latest_only", g->latest_only);
         cJSON_AddNumberToObject(e, "connected_s", round(g->connected_s * 1000) / 1000);
-        cJSON_AddNumberToObject(e, "frames_offered", (double)g->offered);
-        cJSON_AddNumberToObject(e, "frames_sent", (double)g->sent);
-        cJSON_AddNumberToObject(e, "frames_dropped", (double)g->dropped);
-        cJSON_AddNumberToObject(e, "frames_refused", (double)g->refused);
-        cJSON_AddNumberToObject(e, "frames_written", (double)g->written);
-        cJSON_AddNumberToObject(e, "frames_unsent", (double)g->unsent);
+        add_frame_counts(e, &g->fc);
     }
     return o;
 }
